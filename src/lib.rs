@@ -1,0 +1,15 @@
+//! pointst3r: point tracking with PointSt3R on small CPUs.
+//!
+//! This crate holds the dataset readers ([`data`]), the TAP-Vid metrics ([`metrics`]), the
+//! synthetic benchmark generator ([`synth`]), evaluation ([`eval`]) and pictures ([`viz`]).
+
+pub mod data;
+pub mod error;
+pub mod eval;
+pub mod metrics;
+pub mod npz;
+pub mod pickle;
+pub mod synth;
+pub mod viz;
+
+pub use error::{Error, Result};

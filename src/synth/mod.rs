@@ -1,0 +1,1 @@
+//! The synthetic dynamic-scene generator (see docs/formats.md).
