@@ -1,1 +1,568 @@
-//! eval
+//! Evaluation: run a tracker (or read a tracker's predictions) on a dataset and score it with
+//! tapnet's TAP-Vid metrics, per video and as the plain mean over videos.
+//!
+//! Queries are sampled from the ground truth as tapnet samples them ([`QueryMode`]). Predictions
+//! and ground truth are brought to 256x256 by pure scaling before scoring (tapnet's convention,
+//! see [`crate::metrics`]). Where the dataset labels tracks static or dynamic, the same metrics
+//! are also computed over the dynamic and the static queries of each video; those split means
+//! average over the videos that have at least one query of that kind.
+//!
+//! # Predictions file
+//! An `.npz` holding, for each video `<name>` (list-style pickles name theirs `video_0`, ...):
+//! * `<name>/query_points` float32 `[n, 3]`: (t, y, x), with t a frame index and (x, y)
+//!   normalised (divided by the frame's width and height); rows in tapnet's query order for
+//!   the chosen mode (`first`: tracks visible at least once, in dataset order; `strided`: for
+//!   t = 0, 5, 10, ... the tracks visible at t, in dataset order). A file whose queries differ
+//!   from the dataset's is refused.
+//! * `<name>/tracks` float32 `[n, T, 2]`: predicted (x, y), normalised, raster convention
+//!   ((0, 0) is the top-left corner of the top-left pixel).
+//! * `<name>/occluded` bool `[n, T]`: predicted occlusion.
+
+use std::path::{Path, PathBuf};
+
+use ndarray::{Array2, Array3, ArrayView2, Axis};
+use serde::Serialize;
+
+use crate::data::{Dataset, Video};
+use crate::error::{Error, Result};
+use crate::metrics::{self, Metrics, QueryMode, QuerySet, EVAL_RESOLUTION};
+use crate::npz::{NpzReader, NpzWriter};
+
+/// What a tracker predicts for a video's queries, in pixels of the stored frames.
+#[derive(Clone, Debug)]
+pub struct Prediction {
+    /// `[n, T, 2]` (x, y), raster convention.
+    pub tracks: Array3<f32>,
+    /// `[n, T]`, true = predicted occluded.
+    pub occluded: Array2<bool>,
+}
+
+/// Anything that predicts tracks for queries on a video.
+pub trait Tracker {
+    /// A short name for reports.
+    fn name(&self) -> String;
+    /// Predicts every query of `queries` (query points as (t, y, x) in pixels) on `video`.
+    fn predict(&mut self, video: &Video, queries: &QuerySet) -> Result<Prediction>;
+}
+
+/// The floor: every query stays where it was asked, visible, in every frame.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StaticTracker;
+
+impl Tracker for StaticTracker {
+    fn name(&self) -> String {
+        "static".into()
+    }
+
+    fn predict(&mut self, video: &Video, queries: &QuerySet) -> Result<Prediction> {
+        let (n, t) = (queries.len(), video.num_frames());
+        let mut tracks = Array3::zeros((n, t, 2));
+        for (i, q) in queries.query_points.outer_iter().enumerate() {
+            for j in 0..t {
+                tracks[[i, j, 0]] = q[2];
+                tracks[[i, j, 1]] = q[1];
+            }
+        }
+        Ok(Prediction {
+            tracks,
+            occluded: Array2::from_elem((n, t), false),
+        })
+    }
+}
+
+/// Normalised query points (t, y / H, x / W) of a query set given in pixels.
+pub fn normalised_queries(queries: &QuerySet, (w, h): (u32, u32)) -> Array2<f32> {
+    let mut q = queries.query_points.clone();
+    for mut row in q.outer_iter_mut() {
+        row[1] = (f64::from(row[1]) / f64::from(h)) as f32;
+        row[2] = (f64::from(row[2]) / f64::from(w)) as f32;
+    }
+    q
+}
+
+/// Reads a predictions file (module docs) as a [`Tracker`].
+pub struct PredictionsFile {
+    reader: NpzReader,
+}
+
+impl PredictionsFile {
+    /// Opens `path`.
+    pub fn open(path: &Path) -> Result<Self> {
+        Ok(PredictionsFile {
+            reader: NpzReader::open(path)?,
+        })
+    }
+}
+
+/// Largest difference between a file's normalised query coordinate and ours that still counts
+/// as the same query (float32 rounding of x / W over a few thousand pixels is far below it).
+const QUERY_TOLERANCE: f32 = 1e-4;
+
+impl Tracker for PredictionsFile {
+    fn name(&self) -> String {
+        format!("predictions {}", self.reader.path().display())
+    }
+
+    fn predict(&mut self, video: &Video, queries: &QuerySet) -> Result<Prediction> {
+        let path = self.reader.path().to_path_buf();
+        let name = &video.name;
+        let (n, t) = (queries.len(), video.num_frames());
+        let (w, h) = video.frames.size();
+        let key = |k: &str| format!("{name}/{k}");
+        if !self.reader.contains(&key("tracks")) {
+            return Err(Error::field(
+                &path,
+                key("tracks"),
+                format!("missing: the file has no predictions for video `{name}`"),
+            ));
+        }
+        let qp = self.reader.read_f32(&key("query_points"), 2)?;
+        let ours = normalised_queries(queries, (w, h));
+        if qp.shape() != ours.shape() {
+            return Err(Error::field(
+                &path,
+                key("query_points"),
+                format!(
+                    "shape {:?}, but the dataset gives {n} queries in `{}` mode",
+                    qp.shape(),
+                    query_mode_hint(queries)
+                ),
+            ));
+        }
+        for (i, (a, b)) in qp.outer_iter().zip(ours.outer_iter()).enumerate() {
+            let same = a
+                .iter()
+                .zip(b.iter())
+                .all(|(x, y)| (x - y).abs() <= QUERY_TOLERANCE);
+            if !same {
+                return Err(Error::field(
+                    &path,
+                    key("query_points"),
+                    format!(
+                        "row {i} is (t, y, x) = ({}, {}, {}), the dataset's query is ({}, {}, {}): \
+                         predictions were made for other queries or another query mode",
+                        a[0], a[1], a[2], b[0], b[1], b[2]
+                    ),
+                ));
+            }
+        }
+        let tracks = self.reader.read_f32(&key("tracks"), 3)?;
+        if tracks.shape() != [n, t, 2] {
+            return Err(Error::field(
+                &path,
+                key("tracks"),
+                format!("shape {:?}, expected [{n}, {t}, 2]", tracks.shape()),
+            ));
+        }
+        let occluded = self.reader.read_bool(&key("occluded"), 2)?;
+        if occluded.shape() != [n, t] {
+            return Err(Error::field(
+                &path,
+                key("occluded"),
+                format!("shape {:?}, expected [{n}, {t}]", occluded.shape()),
+            ));
+        }
+        let occluded = occluded
+            .into_dimensionality::<ndarray::Ix2>()
+            .expect("shape checked");
+        let mut tracks = tracks
+            .into_dimensionality::<ndarray::Ix3>()
+            .expect("shape checked");
+        for i in 0..n {
+            for j in 0..t {
+                let (x, y) = (tracks[[i, j, 0]], tracks[[i, j, 1]]);
+                if !occluded[[i, j]] && !(x.is_finite() && y.is_finite()) {
+                    return Err(Error::field(
+                        &path,
+                        key("tracks"),
+                        format!("query {i} frame {j} is predicted visible at a non-finite position ({x}, {y})"),
+                    ));
+                }
+                tracks[[i, j, 0]] = (f64::from(x) * f64::from(w)) as f32;
+                tracks[[i, j, 1]] = (f64::from(y) * f64::from(h)) as f32;
+            }
+        }
+        Ok(Prediction { tracks, occluded })
+    }
+}
+
+fn query_mode_hint(q: &QuerySet) -> &'static str {
+    // Strided sampling can repeat a track; first never does.
+    let mut seen = std::collections::HashSet::new();
+    if q.track.iter().all(|t| seen.insert(*t)) {
+        "first"
+    } else {
+        "strided"
+    }
+}
+
+/// Writes predictions in the layout of the module docs.
+pub struct PredictionWriter {
+    writer: NpzWriter,
+}
+
+impl PredictionWriter {
+    /// Creates `path` (written in full only when [`PredictionWriter::finish`] succeeds).
+    pub fn create(path: &Path) -> Result<Self> {
+        Ok(PredictionWriter {
+            writer: NpzWriter::create(path)?,
+        })
+    }
+
+    /// Adds one video's predictions.
+    pub fn add(&mut self, video: &Video, queries: &QuerySet, pred: &Prediction) -> Result<()> {
+        let (w, h) = video.frames.size();
+        let q = normalised_queries(queries, (w, h));
+        let mut tracks = pred.tracks.clone();
+        for mut p in tracks.lanes_mut(Axis(2)) {
+            p[0] = (f64::from(p[0]) / f64::from(w)) as f32;
+            p[1] = (f64::from(p[1]) / f64::from(h)) as f32;
+        }
+        let name = &video.name;
+        self.writer.add(
+            &format!("{name}/query_points"),
+            q.shape(),
+            q.as_standard_layout().as_slice().expect("standard layout"),
+        )?;
+        self.writer.add(
+            &format!("{name}/tracks"),
+            tracks.shape(),
+            tracks
+                .as_standard_layout()
+                .as_slice()
+                .expect("standard layout"),
+        )?;
+        self.writer.add(
+            &format!("{name}/occluded"),
+            pred.occluded.shape(),
+            pred.occluded
+                .as_standard_layout()
+                .as_slice()
+                .expect("standard layout"),
+        )
+    }
+
+    /// Completes the file.
+    pub fn finish(self) -> Result<()> {
+        self.writer.finish()
+    }
+}
+
+/// One video's scores.
+#[derive(Clone, Debug, Serialize)]
+pub struct VideoReport {
+    pub name: String,
+    pub num_queries: usize,
+    #[serde(flatten)]
+    pub metrics: Metrics,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dynamic: Option<Metrics>,
+    #[serde(rename = "static", skip_serializing_if = "Option::is_none")]
+    pub static_: Option<Metrics>,
+}
+
+/// A whole evaluation.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub dataset: PathBuf,
+    pub tracker: String,
+    pub query_mode: QueryMode,
+    pub videos: Vec<VideoReport>,
+    /// Plain mean over videos (tapnet's benchmark score).
+    pub mean: Metrics,
+    /// Mean over videos with dynamic queries, of the metrics over those queries.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dynamic: Option<Metrics>,
+    /// Mean over videos with static queries, of the metrics over those queries.
+    #[serde(rename = "static", skip_serializing_if = "Option::is_none")]
+    pub static_: Option<Metrics>,
+}
+
+/// Scores `pred` for `queries` of `video`, at 256x256 (optionally only the queries in `rows`).
+fn score(
+    video: &Video,
+    queries: &QuerySet,
+    pred: &Prediction,
+    mode: QueryMode,
+    rows: Option<&[usize]>,
+) -> Result<Metrics> {
+    let size = video.frames.size();
+    let eval = (EVAL_RESOLUTION, EVAL_RESOLUTION);
+    let gt_tracks =
+        metrics::scale_to_eval(queries.gather3(video.tracks.view())?.view(), size, eval)?;
+    let gt_occ = queries.gather2(video.occluded.view())?;
+    let pred_tracks = metrics::scale_to_eval(pred.tracks.view(), size, eval)?;
+    let mut qp = queries.query_points.clone();
+    let (sx, sy) = (
+        f64::from(EVAL_RESOLUTION) / f64::from(size.0),
+        f64::from(EVAL_RESOLUTION) / f64::from(size.1),
+    );
+    for mut r in qp.outer_iter_mut() {
+        r[1] = (f64::from(r[1]) * sy) as f32;
+        r[2] = (f64::from(r[2]) * sx) as f32;
+    }
+    match rows {
+        None => metrics::tapvid_metrics(
+            qp.view(),
+            gt_occ.view(),
+            gt_tracks.view(),
+            pred.occluded.view(),
+            pred_tracks.view(),
+            mode,
+        ),
+        Some(rows) => {
+            let sel2 = |a: ArrayView2<bool>| a.select(Axis(0), rows);
+            metrics::tapvid_metrics(
+                qp.select(Axis(0), rows).view(),
+                sel2(gt_occ.view()).view(),
+                gt_tracks.select(Axis(0), rows).view(),
+                sel2(pred.occluded.view()).view(),
+                pred_tracks.select(Axis(0), rows).view(),
+                mode,
+            )
+        }
+    }
+}
+
+/// Runs `tracker` over every video of `dataset` and scores it. `predictions`, when given,
+/// receives what the tracker predicted; `progress` is called after each video with its name.
+pub fn evaluate(
+    dataset: &dyn Dataset,
+    tracker: &mut dyn Tracker,
+    mode: QueryMode,
+    mut predictions: Option<&mut PredictionWriter>,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Report> {
+    if dataset.is_empty() {
+        return Err(Error::format(dataset.path(), "the dataset holds no videos"));
+    }
+    let mut videos = Vec::with_capacity(dataset.len());
+    for i in 0..dataset.len() {
+        let video = dataset.video(i)?;
+        let queries = metrics::sample_queries(video.occluded.view(), video.tracks.view(), mode)?;
+        let pred = tracker.predict(&video, &queries)?;
+        let n = queries.len();
+        if pred.tracks.shape() != [n, video.num_frames(), 2]
+            || pred.occluded.shape() != [n, video.num_frames()]
+        {
+            return Err(Error::Invalid(format!(
+                "tracker `{}` returned tracks {:?} / occlusion {:?} for {n} queries of {} frames on video `{}`",
+                tracker.name(),
+                pred.tracks.shape(),
+                pred.occluded.shape(),
+                video.num_frames(),
+                video.name
+            )));
+        }
+        if let Some(w) = predictions.as_deref_mut() {
+            w.add(&video, &queries, &pred)?;
+        }
+        let all = score(&video, &queries, &pred, mode, None)?;
+        let (mut dynamic, mut static_) = (None, None);
+        if let Some(labels) = &video.dynamic {
+            let (dyn_rows, static_rows): (Vec<usize>, Vec<usize>) =
+                (0..n).partition(|&r| labels[queries.track[r]]);
+            if !dyn_rows.is_empty() {
+                dynamic = Some(score(&video, &queries, &pred, mode, Some(&dyn_rows))?);
+            }
+            if !static_rows.is_empty() {
+                static_ = Some(score(&video, &queries, &pred, mode, Some(&static_rows))?);
+            }
+        }
+        progress(&video.name);
+        videos.push(VideoReport {
+            name: video.name.clone(),
+            num_queries: n,
+            metrics: all,
+            dynamic,
+            static_,
+        });
+    }
+    let mean = metrics::mean(&videos.iter().map(|v| v.metrics.clone()).collect::<Vec<_>>());
+    let split = |f: fn(&VideoReport) -> Option<&Metrics>| {
+        let v: Vec<Metrics> = videos.iter().filter_map(|r| f(r).cloned()).collect();
+        (!v.is_empty()).then(|| metrics::mean(&v))
+    };
+    let dynamic = split(|r| r.dynamic.as_ref());
+    let static_ = split(|r| r.static_.as_ref());
+    Ok(Report {
+        dataset: dataset.path().to_path_buf(),
+        tracker: tracker.name(),
+        query_mode: mode,
+        videos,
+        mean,
+        dynamic,
+        static_,
+    })
+}
+
+/// The headline metrics, in the order tables print them.
+pub const HEADLINE: [(&str, &str); 3] = [
+    ("average_jaccard", "AJ"),
+    ("average_pts_within_thresh", "delta_avg"),
+    ("occlusion_accuracy", "OA"),
+];
+
+impl Report {
+    /// A plain-text table: one row per video, then the mean (and splits), values x100.
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let width = self
+            .videos
+            .iter()
+            .map(|v| v.name.len())
+            .chain([8])
+            .max()
+            .unwrap_or(8);
+        let mut s = String::new();
+        let _ = write!(s, "{:<width$} {:>7}", "video", "queries");
+        for (_, short) in HEADLINE {
+            let _ = write!(s, " {short:>9}");
+        }
+        s.push('\n');
+        let row = |s: &mut String, name: &str, n: Option<usize>, m: &Metrics| {
+            let _ = write!(
+                s,
+                "{name:<width$} {:>7}",
+                n.map_or(String::new(), |n| n.to_string())
+            );
+            for (key, _) in HEADLINE {
+                let v = m.get(key).unwrap_or(f64::NAN) * 100.0;
+                let _ = write!(s, " {v:>9.2}");
+            }
+            s.push('\n');
+        };
+        for v in &self.videos {
+            row(&mut s, &v.name, Some(v.num_queries), &v.metrics);
+        }
+        let total: usize = self.videos.iter().map(|v| v.num_queries).sum();
+        row(&mut s, "mean", Some(total), &self.mean);
+        if let Some(m) = &self.dynamic {
+            row(&mut s, "dynamic", None, m);
+        }
+        if let Some(m) = &self.static_ {
+            row(&mut s, "static", None, m);
+        }
+        s
+    }
+
+    /// The JSON document of `eval --json`: `{"videos": [...], "mean": {...}, ...}`, fractions.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("reports serialise")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{Bytes, Frames};
+
+    fn video(tracks: Vec<f32>, occluded: Vec<bool>, n: usize, t: usize) -> Video {
+        Video {
+            name: "v".into(),
+            frames: Frames::Raw {
+                data: Bytes::owned(vec![0; t * 16 * 8 * 3]),
+                len: t,
+                width: 16,
+                height: 8,
+            },
+            tracks: Array3::from_shape_vec((n, t, 2), tracks).unwrap(),
+            occluded: Array2::from_shape_vec((n, t), occluded).unwrap(),
+            valid: None,
+            tracks_3d: None,
+            points_3d_frame: None,
+            intrinsics: None,
+            extrinsics_w2c: None,
+            dynamic: Some((0..n).map(|i| i == 0).collect()),
+            queries_txy: None,
+        }
+    }
+
+    struct One(Video);
+    impl Dataset for One {
+        fn format(&self) -> crate::data::Format {
+            crate::data::Format::Synth
+        }
+        fn path(&self) -> &Path {
+            Path::new("mem")
+        }
+        fn len(&self) -> usize {
+            1
+        }
+        fn name(&self, _: usize) -> &str {
+            "v"
+        }
+        fn video(&self, _: usize) -> Result<Video> {
+            Ok(self.0.clone())
+        }
+    }
+
+    #[test]
+    fn static_tracker_scores_by_hand() {
+        // Track 0 (dynamic) moves 1 px/frame in x at 16x8 -> 16 px/frame at 256x256; track 1
+        // (static) does not move. 3 frames, both visible from frame 0. Query mode first:
+        // frames 1 and 2 are scored.
+        let v = video(
+            vec![1.0, 1.0, 2.0, 1.0, 3.0, 1.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0],
+            vec![false; 6],
+            2,
+            3,
+        );
+        let mut tr = StaticTracker;
+        let r = evaluate(&One(v), &mut tr, QueryMode::First, None, &mut |_| {}).unwrap();
+        let m = &r.mean;
+        // Track 1: both scored frames hit at every threshold. Track 0: errors 16 and 32 px at
+        // 256x256, so no hit at any threshold (16 is not < 16). pts_within_d = 2/4 for all d.
+        assert_eq!(m.get("average_pts_within_thresh"), Some(0.5));
+        // Everything predicted visible and visible: OA = 1.
+        assert_eq!(m.get("occlusion_accuracy"), Some(1.0));
+        // jaccard_d = TP / (visible + FP) = 2 / (4 + 2).
+        assert!((m.get("average_jaccard").unwrap() - 2.0 / 6.0).abs() < 1e-12);
+        assert_eq!(
+            r.dynamic.as_ref().unwrap().get("average_pts_within_thresh"),
+            Some(0.0)
+        );
+        assert_eq!(
+            r.static_.as_ref().unwrap().get("average_pts_within_thresh"),
+            Some(1.0)
+        );
+        assert!(r.table().contains("mean"));
+        let j: serde_json::Value = serde_json::from_str(&r.to_json()).unwrap();
+        assert_eq!(j["mean"]["average_pts_within_thresh"], 0.5);
+        assert_eq!(j["videos"][0]["name"], "v");
+    }
+
+    #[test]
+    fn predictions_round_trip_and_mismatch_is_refused() {
+        let v = video(
+            vec![1.0, 1.0, 2.0, 1.0, 3.0, 1.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0],
+            vec![false; 6],
+            2,
+            3,
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("pred.npz");
+        let mut w = PredictionWriter::create(&p).unwrap();
+        let ds = One(v.clone());
+        let a = evaluate(
+            &ds,
+            &mut StaticTracker,
+            QueryMode::First,
+            Some(&mut w),
+            &mut |_| {},
+        )
+        .unwrap();
+        w.finish().unwrap();
+        let mut f = PredictionsFile::open(&p).unwrap();
+        let b = evaluate(&ds, &mut f, QueryMode::First, None, &mut |_| {}).unwrap();
+        assert_eq!(a.mean, b.mean);
+        // Strided mode samples other queries (track 0 at t=0 only, with 3 frames): refused.
+        let mut f = PredictionsFile::open(&p).unwrap();
+        let mut v2 = v;
+        v2.occluded[[1, 0]] = true;
+        let e = evaluate(&One(v2), &mut f, QueryMode::First, None, &mut |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("v/query_points"), "{e}");
+    }
+}

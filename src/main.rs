@@ -1,1 +1,358 @@
-fn main() {}
+//! The `pointst3r` command line.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use pointst3r::data::{self, Format};
+use pointst3r::eval::{self, PredictionWriter, PredictionsFile, StaticTracker, Tracker};
+use pointst3r::metrics::QueryMode;
+use pointst3r::viz;
+
+#[derive(Parser)]
+#[command(
+    name = "pointst3r",
+    version,
+    about = "Track any point through a video with PointSt3R on a small CPU"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate synthetic dynamic scenes with exact ground truth (our benchmark and training data).
+    Synth(SynthArgs),
+    /// Score a tracker, or a tracker's predictions, on a dataset with the TAP-Vid metrics.
+    Eval(EvalArgs),
+    /// Draw a dataset's ground-truth tracks over its frames (animated GIF or PNG strip).
+    Show(ShowArgs),
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Output folder (must not exist, or be empty).
+    #[arg(long)]
+    out: PathBuf,
+    /// Start from a preset: `val` (the fixed benchmark) or `train`; flags override its values.
+    #[arg(long)]
+    preset: Option<String>,
+    /// Number of videos.
+    #[arg(long)]
+    videos: Option<usize>,
+    /// Frames per video.
+    #[arg(long)]
+    frames: Option<usize>,
+    /// Frame width in pixels.
+    #[arg(long)]
+    width: Option<u32>,
+    /// Frame height in pixels.
+    #[arg(long)]
+    height: Option<u32>,
+    /// Tracks per video.
+    #[arg(long)]
+    tracks: Option<usize>,
+    /// Moving objects per video, `N` or `MIN-MAX`.
+    #[arg(long)]
+    objects: Option<String>,
+    /// Random seed (the output is a function of the options and the seed only).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Share of videos with a static camera, in [0, 1].
+    #[arg(long)]
+    static_camera_share: Option<f64>,
+    /// Folder of photographs (JPEG/PNG) to crop textures from, besides procedural ones.
+    #[arg(long)]
+    textures: Option<PathBuf>,
+    /// Also draw each video's ground truth to `<video>/preview.gif`.
+    #[arg(long)]
+    preview: bool,
+}
+
+#[derive(Args)]
+struct DatasetArgs {
+    /// Dataset file or folder.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Dataset format.
+    #[arg(long, value_enum, default_value = "auto")]
+    format: Format,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    dataset: DatasetArgs,
+    /// How queries are sampled from the ground truth (tapnet's modes).
+    #[arg(long, value_enum, default_value = "first")]
+    query_mode: QueryMode,
+    /// A built-in tracker: `static` predicts the query position, visible, in every frame.
+    #[arg(long, value_parser = ["static"], conflicts_with = "predictions", required_unless_present = "predictions")]
+    tracker: Option<String>,
+    /// Score a tracker's predictions (an .npz in the layout of the README).
+    #[arg(long)]
+    predictions: Option<PathBuf>,
+    /// Write the metrics as JSON to this file.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write what the tracker predicted (same .npz layout as --predictions).
+    #[arg(long)]
+    write_predictions: Option<PathBuf>,
+    /// Replace output files that already exist.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args)]
+struct ShowArgs {
+    #[command(flatten)]
+    dataset: DatasetArgs,
+    /// Video to draw: its name or its index.
+    #[arg(long, default_value = "0")]
+    video: String,
+    /// Output: `.gif` (animated) or `.png` (a strip of frames).
+    #[arg(long)]
+    out: PathBuf,
+    /// Draw at most this many tracks (evenly spaced through the dataset's order).
+    #[arg(long, default_value_t = 64)]
+    max_tracks: usize,
+    /// Trail length in frames.
+    #[arg(long, default_value_t = 8)]
+    trail: usize,
+    /// Scale of the output relative to the stored frames.
+    #[arg(long, default_value_t = 1.0)]
+    scale: f32,
+    /// Frames per second of the GIF.
+    #[arg(long, default_value_t = 10)]
+    fps: u32,
+    /// Frames in the PNG strip.
+    #[arg(long, default_value_t = 6)]
+    strip_frames: usize,
+    /// Replace the output file if it exists.
+    #[arg(long)]
+    force: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Synth(a) => cmd_synth(a),
+        Command::Eval(a) => cmd_eval(a),
+        Command::Show(a) => cmd_show(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if is_broken_pipe(&e) {
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("pointst3r: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+/// Refuses to write `out` over an existing file (unless `force`) or over any of `inputs`.
+fn check_output(out: &Path, force: bool, inputs: &[&Path]) -> Result<()> {
+    let canon = |p: &Path| std::fs::canonicalize(p).ok();
+    if let Some(o) = canon(out) {
+        for i in inputs {
+            if let Some(i) = canon(i) {
+                if o == i || o.starts_with(&i) {
+                    bail!(
+                        "{}: refusing to write an output over an input",
+                        out.display()
+                    );
+                }
+            }
+        }
+        if !force {
+            bail!(
+                "{}: already exists (pass --force to replace it)",
+                out.display()
+            );
+        }
+        if o.is_dir() {
+            bail!("{}: is a folder, expected a file name", out.display());
+        }
+    }
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if !parent.is_dir() {
+            bail!(
+                "{}: the folder {} does not exist",
+                out.display(),
+                parent.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg:<12} [{bar:30}] {pos}/{len} {wide_msg} ETA {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+fn cmd_synth(a: SynthArgs) -> Result<()> {
+    let _ = (
+        &a,
+        parse_range as fn(&str) -> Result<(usize, usize)>,
+        draw_video as fn(_, _, _, _, _, _, _) -> _,
+    );
+    bail!("synth: being wired")
+}
+
+fn parse_range(s: &str) -> Result<(usize, usize)> {
+    let (lo, hi) = match s.split_once('-') {
+        Some((a, b)) => (a.trim().parse()?, b.trim().parse()?),
+        None => {
+            let n = s.trim().parse()?;
+            (n, n)
+        }
+    };
+    if lo > hi {
+        bail!("the minimum {lo} is above the maximum {hi}");
+    }
+    Ok((lo, hi))
+}
+
+fn cmd_eval(a: EvalArgs) -> Result<()> {
+    let ds_path = a.dataset.dataset.as_path();
+    let mut inputs = vec![ds_path];
+    if let Some(p) = &a.predictions {
+        inputs.push(p);
+    }
+    for out in [&a.json, &a.write_predictions].into_iter().flatten() {
+        check_output(out, a.force, &inputs)?;
+    }
+    let ds = data::open(ds_path, a.dataset.format)
+        .with_context(|| format!("opening dataset {}", ds_path.display()))?;
+    let mut tracker: Box<dyn Tracker> = match (&a.tracker, &a.predictions) {
+        (_, Some(p)) => Box::new(
+            PredictionsFile::open(p)
+                .with_context(|| format!("opening predictions {}", p.display()))?,
+        ),
+        (Some(t), None) if t == "static" => Box::new(StaticTracker),
+        _ => bail!("give --tracker static or --predictions FILE"),
+    };
+    let mut writer = a
+        .write_predictions
+        .as_deref()
+        .map(PredictionWriter::create)
+        .transpose()?;
+    let pb = bar(ds.len() as u64, "eval");
+    let report = eval::evaluate(
+        ds.as_ref(),
+        tracker.as_mut(),
+        a.query_mode,
+        writer.as_mut(),
+        &mut |name| {
+            pb.set_message(name.to_string());
+            pb.inc(1);
+        },
+    )?;
+    pb.finish_and_clear();
+    if let Some(w) = writer {
+        w.finish()?;
+    }
+    print!("{}", report.table());
+    if let Some(j) = &a.json {
+        std::fs::write(j, report.to_json()).with_context(|| format!("writing {}", j.display()))?;
+    }
+    Ok(())
+}
+
+fn cmd_show(a: ShowArgs) -> Result<()> {
+    let ds_path = a.dataset.dataset.as_path();
+    check_output(&a.out, a.force, &[ds_path])?;
+    let ds = data::open(ds_path, a.dataset.format)
+        .with_context(|| format!("opening dataset {}", ds_path.display()))?;
+    let index = match (0..ds.len()).find(|&i| ds.name(i) == a.video) {
+        Some(i) => i,
+        None => match a.video.parse::<usize>() {
+            Ok(i) if i < ds.len() => i,
+            _ => bail!(
+                "{}: no video named or numbered `{}` (it has {} videos, the first `{}`)",
+                ds_path.display(),
+                a.video,
+                ds.len(),
+                if ds.is_empty() { "" } else { ds.name(0) }
+            ),
+        },
+    };
+    if !(a.scale > 0.0 && a.scale <= 8.0) {
+        bail!("--scale {} must be in (0, 8]", a.scale);
+    }
+    let video = ds.video(index)?;
+    let style = viz::Style {
+        trail: a.trail,
+        scale: a.scale,
+        radius: (3.0 * a.scale).max(2.0),
+    };
+    draw_video(
+        &video,
+        ds.path(),
+        &a.out,
+        &style,
+        a.max_tracks,
+        a.fps,
+        a.strip_frames,
+    )?;
+    eprintln!("wrote {}", a.out.display());
+    Ok(())
+}
+
+fn draw_video(
+    video: &data::Video,
+    source: &Path,
+    out: &Path,
+    style: &viz::Style,
+    max_tracks: usize,
+    fps: u32,
+    strip_frames: usize,
+) -> Result<()> {
+    let n = video.num_tracks();
+    let keep: Vec<usize> = if n <= max_tracks {
+        (0..n).collect()
+    } else {
+        (0..max_tracks).map(|k| k * n / max_tracks).collect()
+    };
+    let tracks = video.tracks.select(ndarray::Axis(0), &keep);
+    let occ = video.occluded.select(ndarray::Axis(0), &keep);
+    let frames = (0..video.num_frames()).map(|t| video.frames.get(t, source));
+    let drawn = viz::render(frames, tracks.view(), occ.view(), style)?;
+    match out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .as_deref()
+    {
+        Some("gif") => viz::write_gif(out, &drawn, fps)?,
+        Some("png") => {
+            let img = viz::strip(&drawn, strip_frames, 3).context("the video has no frames")?;
+            img.save(out)
+                .with_context(|| format!("writing {}", out.display()))?;
+        }
+        _ => bail!("{}: the output must end in .gif or .png", out.display()),
+    }
+    Ok(())
+}
