@@ -6,6 +6,7 @@
 pub mod data;
 pub mod error;
 pub mod eval;
+pub mod matcher;
 pub mod metrics;
 pub mod npz;
 pub mod pickle;
