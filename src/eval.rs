@@ -171,7 +171,7 @@ impl Tracker for PredictionsFile {
         for i in 0..n {
             for j in 0..t {
                 let (x, y) = (tracks[[i, j, 0]], tracks[[i, j, 1]]);
-                if !occluded[[i, j]] && !(x.is_finite() && y.is_finite()) {
+                if !occluded[[i, j]] && (!x.is_finite() || !y.is_finite()) {
                     return Err(Error::field(
                         &path,
                         key("tracks"),

@@ -198,8 +198,8 @@ impl NpyArray {
                 let mut v = Vec::with_capacity(self.len());
                 for i in 0..self.len() {
                     match self.get_f64(i) {
-                        x if x == 0.0 => v.push(false),
-                        x if x == 1.0 => v.push(true),
+                        0.0 => v.push(false),
+                        1.0 => v.push(true),
                         x => return Err(format!("expected a boolean mask, found the value {x}")),
                     }
                 }
@@ -511,7 +511,7 @@ impl NpyElement for bool {
 /// Encodes a complete `.npy` file (version 1.0, or 2.0 for a huge header), C order.
 pub fn encode_npy<T: NpyElement>(shape: &[usize], data: &[T]) -> Vec<u8> {
     let header = npy_header(T::DESCR, shape);
-    let mut out = Vec::with_capacity(header.len() + data.len() * std::mem::size_of::<T>());
+    let mut out = Vec::with_capacity(header.len() + std::mem::size_of_val(data));
     out.extend_from_slice(&header);
     for &x in data {
         x.put(&mut out);

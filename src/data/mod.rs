@@ -17,7 +17,12 @@ use ndarray::{Array2, Array3};
 
 use crate::error::{Error, Result};
 
+pub mod egopoints;
+pub mod kinetics;
+pub mod pointodyssey;
 pub mod synth;
+pub mod tapvid3d;
+pub mod tapvid_pickle;
 
 /// A byte buffer that is either owned or a range of a shared memory map.
 #[derive(Clone)]
@@ -266,7 +271,7 @@ impl Video {
         for i in 0..n {
             for j in 0..t {
                 if !self.occluded[[i, j]]
-                    && !(self.tracks[[i, j, 0]].is_finite() && self.tracks[[i, j, 1]].is_finite())
+                    && (!self.tracks[[i, j, 0]].is_finite() || !self.tracks[[i, j, 1]].is_finite())
                 {
                     return Err(f(
                         "tracks",
@@ -315,4 +320,104 @@ pub trait Dataset: Send + Sync {
     fn name(&self, i: usize) -> &str;
     /// Loads video `i` (validated with [`Video::validate`]).
     fn video(&self, i: usize) -> Result<Video>;
+}
+
+/// Opens the dataset at `path` in `format` ([`Format::Auto`]: see [`detect`]).
+pub fn open(path: &Path, format: Format) -> Result<Box<dyn Dataset>> {
+    let format = match format {
+        Format::Auto => detect(path)?,
+        f => f,
+    };
+    match format {
+        Format::Auto => Err(Error::Invalid(format!(
+            "{}: could not detect the dataset format",
+            path.display()
+        ))),
+        Format::TapvidPickle => tapvid_pickle::open(path),
+        Format::Kinetics => kinetics::open(path),
+        Format::Egopoints => egopoints::open(path),
+        Format::Pointodyssey => pointodyssey::open(path),
+        Format::Tapvid3d => tapvid3d::open(path),
+        // TODO(lead): wire once `synth::open(path: &Path) -> Result<Box<dyn Dataset>>` exists.
+        // Format::Synth => synth::open(path),
+        Format::Synth => Err(Error::Invalid(format!(
+            "{}: the synthetic-benchmark reader is not wired in yet",
+            path.display()
+        ))),
+    }
+}
+
+/// Whether the `.npz` at `p` is a TAP-Vid-3D clip (has `tracks_XYZ`).
+fn is_tapvid3d_clip(p: &Path) -> bool {
+    crate::npz::NpzReader::open(p)
+        .map(|z| z.contains("tracks_XYZ") || z.contains("tracks_xyz"))
+        .unwrap_or(false)
+}
+
+/// Tells the format of the dataset at `path` from its extension and contents:
+/// a `.pkl` is unpickled (memory-mapped, frames not decoded) to tell a Kinetics shard (JPEG
+/// bytes) from a DAVIS / RGB-Stacking / RoboTAP pickle (uint8 frames); a folder with
+/// `dataset.json` is our synthetic benchmark; a folder (of folders) with `annot.npz` is
+/// EgoPoints, with `anno.npz` PointOdyssey; an `.npz` with `tracks_XYZ`, or a folder of them,
+/// TAP-Vid-3D; a folder of `.pkl` shards, Kinetics.
+pub fn detect(path: &Path) -> Result<Format> {
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    let ext = |p: &Path, e: &str| p.extension().is_some_and(|x| x.eq_ignore_ascii_case(e));
+    if meta.is_file() {
+        if ext(path, "pkl") || ext(path, "pickle") {
+            let v = crate::pickle::load(path)?;
+            return Ok(if crate::pickle::looks_like_kinetics(&v) {
+                Format::Kinetics
+            } else {
+                Format::TapvidPickle
+            });
+        }
+        if ext(path, "npz") {
+            if is_tapvid3d_clip(path) {
+                return Ok(Format::Tapvid3d);
+            }
+            return Err(Error::format(
+                path,
+                "an .npz without `tracks_XYZ` (open EgoPoints / PointOdyssey sequences by \
+                 their folder)",
+            ));
+        }
+        return Err(Error::format(
+            path,
+            "unknown dataset file type (expected .pkl or .npz, or a folder)",
+        ));
+    }
+    // TODO(lead): `|| synth::looks_like(path)` once synth.rs provides it.
+    if path.join("dataset.json").is_file() {
+        return Ok(Format::Synth);
+    }
+    if path.join("annot.npz").is_file() {
+        return Ok(Format::Egopoints);
+    }
+    if path.join("anno.npz").is_file() {
+        return Ok(Format::Pointodyssey);
+    }
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(path)
+        .map_err(|e| Error::io(path, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    if entries.iter().any(|p| p.join("annot.npz").is_file()) {
+        return Ok(Format::Egopoints);
+    }
+    if entries.iter().any(|p| p.join("anno.npz").is_file()) {
+        return Ok(Format::Pointodyssey);
+    }
+    if let Some(p) = entries.iter().find(|p| ext(p, "npz") && p.is_file()) {
+        if is_tapvid3d_clip(p) {
+            return Ok(Format::Tapvid3d);
+        }
+    }
+    if entries.iter().any(|p| ext(p, "pkl") && p.is_file()) {
+        return Ok(Format::Kinetics);
+    }
+    Err(Error::format(
+        path,
+        "could not detect the dataset format of this folder (pass --format)",
+    ))
 }

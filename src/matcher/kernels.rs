@@ -9,8 +9,15 @@ use super::{insert, DescMap, Isa, Match, BLOCK};
 /// Scores every pixel of `map` for the `nb` normalised queries in `q` (`[nb, C]`) and merges
 /// them into `results` (`[nb, k]`, best first). Returns false if the map has a non-finite
 /// value (its squared norm at some pixel is not finite).
-pub(super) fn block(isa: Isa, map: &DescMap, q: &[f32], nb: usize, k: usize, results: &mut [Match]) -> bool {
-    debug_assert!(nb >= 1 && nb <= BLOCK);
+pub(super) fn block(
+    isa: Isa,
+    map: &DescMap,
+    q: &[f32],
+    nb: usize,
+    k: usize,
+    results: &mut [Match],
+) -> bool {
+    debug_assert!((1..=BLOCK).contains(&nb));
     debug_assert_eq!(q.len(), nb * map.channels());
     debug_assert_eq!(results.len(), nb * k);
     macro_rules! by_nb {
@@ -134,7 +141,12 @@ fn avx512_all<const NB: usize>(map: &DescMap, q: &[f32], k: usize, results: &mut
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn avx512<const NB: usize>(map: &DescMap, q: &[f32], k: usize, results: &mut [Match]) -> bool {
+unsafe fn avx512<const NB: usize>(
+    map: &DescMap,
+    q: &[f32],
+    k: usize,
+    results: &mut [Match],
+) -> bool {
     use std::arch::x86_64::*;
     const L: usize = 16;
     let (c, hw, data) = (map.channels(), map.pixels(), map.data());

@@ -37,7 +37,8 @@ impl Isa {
     pub fn detect() -> Isa {
         static BEST: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
         *BEST.get_or_init(|| {
-            let forced = std::env::var("POINTST3R_FORCE_SCALAR").is_ok_and(|v| !v.is_empty() && v != "0");
+            let forced =
+                std::env::var("POINTST3R_FORCE_SCALAR").is_ok_and(|v| !v.is_empty() && v != "0");
             if forced {
                 return Isa::Scalar;
             }
@@ -127,7 +128,9 @@ impl<'a> DescMap<'a> {
     /// `out` (length `channels`). Non-finite coordinates are an error.
     pub fn sample(&self, x: f32, y: f32, out: &mut [f32]) -> Result<()> {
         if !(x.is_finite() && y.is_finite()) {
-            return Err(Error::Invalid(format!("query point ({x}, {y}) is not finite")));
+            return Err(Error::Invalid(format!(
+                "query point ({x}, {y}) is not finite"
+            )));
         }
         if out.len() != self.channels {
             return Err(Error::Invalid(format!(
@@ -200,7 +203,10 @@ impl Matcher {
             )));
         }
         if !Isa::supported().contains(&isa) {
-            return Err(Error::Invalid(format!("this CPU cannot run the {} kernel", isa.name())));
+            return Err(Error::Invalid(format!(
+                "this CPU cannot run the {} kernel",
+                isa.name()
+            )));
         }
         Ok(Matcher {
             isa,
@@ -256,7 +262,9 @@ impl Matcher {
                 nrm = v.mul_add(v, nrm);
             }
             if !nrm.is_finite() {
-                return Err(Error::Invalid(format!("query {i} has a non-finite descriptor")));
+                return Err(Error::Invalid(format!(
+                    "query {i} has a non-finite descriptor"
+                )));
             }
             let inv = if nrm > 0.0 { 1.0 / nrm.sqrt() } else { 0.0 };
             for v in q.iter_mut() {
@@ -273,7 +281,9 @@ impl Matcher {
             finite &= kernels::block(self.isa, map, q, nb, k, r);
         }
         if !finite {
-            return Err(Error::Invalid("descriptor map holds non-finite values".into()));
+            return Err(Error::Invalid(
+                "descriptor map holds non-finite values".into(),
+            ));
         }
         Ok(&self.results[..n * k])
     }
@@ -284,7 +294,8 @@ impl Matcher {
 #[inline]
 pub(crate) fn insert(top: &mut [Match], index: u32, score: f32) {
     let k = top.len();
-    if !(score > top[k - 1].score) {
+    // NaN never enters: `>` is false for it.
+    if score.partial_cmp(&top[k - 1].score) != Some(std::cmp::Ordering::Greater) {
         return;
     }
     let mut pos = k - 1;
@@ -303,22 +314,25 @@ mod tests {
     struct Lcg(u64);
     impl Lcg {
         fn next(&mut self) -> f32 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         }
     }
 
     /// The plain definition: cosine with every pixel, sorted, ties by index.
     fn naive(map: &DescMap, q: &[f32], k: usize) -> Vec<(u32, f32)> {
-        let c = map.channels();
+        assert_eq!(q.len(), map.channels());
         let hw = map.pixels();
         let qn = q.iter().map(|v| v * v).sum::<f32>().sqrt();
         let mut all: Vec<(u32, f32)> = (0..hw)
             .map(|p| {
                 let (mut d, mut n) = (0.0f32, 0.0f32);
-                for ch in 0..c {
+                for (ch, qc) in q.iter().enumerate() {
                     let t = map.data()[ch * hw + p];
-                    d += q[ch] * t;
+                    d += qc * t;
                     n += t * t;
                 }
                 (p as u32, d / (qn * n.sqrt()))
@@ -358,7 +372,12 @@ mod tests {
                 let got = m.top_k(&map, n).unwrap().to_vec();
                 match &reference {
                     None => reference = Some(got),
-                    Some(r) => assert_eq!(&got, r, "{} vs scalar, shape {c}x{h}x{w} n={n} k={k}", isa.name()),
+                    Some(r) => assert_eq!(
+                        &got,
+                        r,
+                        "{} vs scalar, shape {c}x{h}x{w} n={n} k={k}",
+                        isa.name()
+                    ),
                 }
             }
             // The scalar reference agrees with the plain definition (up to rounding).
@@ -427,13 +446,21 @@ mod tests {
         for isa in Isa::supported() {
             let mut m = Matcher::with_isa(1, c, 1, isa).unwrap();
             m.query_mut(0).fill(1.0);
-            assert!(m.top_k(&map, 1).unwrap_err().to_string().contains("non-finite"));
+            assert!(m
+                .top_k(&map, 1)
+                .unwrap_err()
+                .to_string()
+                .contains("non-finite"));
         }
         let good = vec![1.0f32; c * h * w];
         let map = DescMap::new(&good, c, h, w).unwrap();
         let mut m = Matcher::new(1, c, 1).unwrap();
         m.query_mut(0)[2] = f32::INFINITY;
-        assert!(m.top_k(&map, 1).unwrap_err().to_string().contains("query 0"));
+        assert!(m
+            .top_k(&map, 1)
+            .unwrap_err()
+            .to_string()
+            .contains("query 0"));
         assert!(m.top_k(&map, 2).is_err());
         assert!(DescMap::new(&good, c, h, w + 1).is_err());
         assert!(Matcher::new(1, c, 0).is_err());
