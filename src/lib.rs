@@ -10,6 +10,7 @@ pub mod matcher;
 pub mod metrics;
 pub mod npz;
 pub mod pickle;
+pub mod runtime;
 pub mod synth;
 pub mod viz;
 
