@@ -338,12 +338,7 @@ pub fn open(path: &Path, format: Format) -> Result<Box<dyn Dataset>> {
         Format::Egopoints => egopoints::open(path),
         Format::Pointodyssey => pointodyssey::open(path),
         Format::Tapvid3d => tapvid3d::open(path),
-        // TODO(lead): wire once `synth::open(path: &Path) -> Result<Box<dyn Dataset>>` exists.
-        // Format::Synth => synth::open(path),
-        Format::Synth => Err(Error::Invalid(format!(
-            "{}: the synthetic-benchmark reader is not wired in yet",
-            path.display()
-        ))),
+        Format::Synth => synth::open(path),
     }
 }
 
@@ -364,6 +359,9 @@ pub fn detect(path: &Path) -> Result<Format> {
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     let ext = |p: &Path, e: &str| p.extension().is_some_and(|x| x.eq_ignore_ascii_case(e));
     if meta.is_file() {
+        if path.file_name().is_some_and(|n| n == "dataset.json") {
+            return Ok(Format::Synth);
+        }
         if ext(path, "pkl") || ext(path, "pickle") {
             let v = crate::pickle::load(path)?;
             return Ok(if crate::pickle::looks_like_kinetics(&v) {
@@ -387,8 +385,7 @@ pub fn detect(path: &Path) -> Result<Format> {
             "unknown dataset file type (expected .pkl or .npz, or a folder)",
         ));
     }
-    // TODO(lead): `|| synth::looks_like(path)` once synth.rs provides it.
-    if path.join("dataset.json").is_file() {
+    if synth::looks_like(path) || path.join("dataset.json").is_file() {
         return Ok(Format::Synth);
     }
     if path.join("annot.npz").is_file() {
@@ -413,8 +410,14 @@ pub fn detect(path: &Path) -> Result<Format> {
             return Ok(Format::Tapvid3d);
         }
     }
-    if entries.iter().any(|p| ext(p, "pkl") && p.is_file()) {
-        return Ok(Format::Kinetics);
+    if let Some(p) = entries.iter().find(|p| ext(p, "pkl") && p.is_file()) {
+        if crate::pickle::looks_like_kinetics(&crate::pickle::load(p)?) {
+            return Ok(Format::Kinetics);
+        }
+        return Err(Error::format(
+            path,
+            "a folder of TAP-Vid DAVIS / RGB-Stacking / RoboTAP pickles: open one file",
+        ));
     }
     Err(Error::format(
         path,
