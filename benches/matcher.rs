@@ -12,7 +12,9 @@ fn map_data(c: usize, h: usize, w: usize) -> Vec<f32> {
     let mut s = 12345u64;
     (0..c * h * w)
         .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
         })
         .collect()
