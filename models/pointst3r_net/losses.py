@@ -1,0 +1,140 @@
+"""PointSt3R training losses.
+
+total = ConfLoss(Regr3D(L21, avg-distance normalisation), alpha=0.2)
+      + w_static  * ConfMatching(InfoNCE 'proper', T=0.05) over static correspondences
+      + w_dynamic * ConfMatching(InfoNCE, T=0.05) over dynamic correspondences
+      + w_vis     * balanced BCE on the visibility logits
+with w_static = w_dynamic = 0.075, w_vis = 1.0 (paper, Eq. final_loss).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+@dataclass
+class LossConfig:
+    conf_alpha: float = 0.2
+    temperature: float = 0.05
+    w_static: float = 0.075
+    w_dynamic: float = 0.075
+    w_vis: float = 1.0
+    # MASt3R's ConfMatchingLoss: loss * c - alpha * log c with c = mean of the two desc confs
+    match_conf: bool = True
+    match_conf_alpha: float = 10.0
+    npos: int = 4096  # positives per pair (padded with negatives when fewer)
+    dyn_ratio: float = 0.95  # r: share of the positives budget given to dynamic correspondences
+
+
+def _avg_dist_norm(p1, p2, v1, v2):
+    """Per-sample normalisation by the mean distance of valid points (both views) to the origin."""
+    d = (p1.norm(dim=-1) * v1).flatten(1).sum(1) + (p2.norm(dim=-1) * v2).flatten(1).sum(1)
+    n = v1.flatten(1).sum(1) + v2.flatten(1).sum(1)
+    f = (d / n.clamp(min=1)).clamp(min=1e-8)
+    return p1 / f[:, None, None, None], p2 / f[:, None, None, None]
+
+
+def conf_regression_loss(pred, gt, alpha: float):
+    """pred: pts3d1, pts3d2 [B,H,W,3], conf1, conf2 [B,H,W]; gt: pts1, pts2, valid1, valid2."""
+    v1, v2 = gt["valid1"].float(), gt["valid2"].float()
+    pp1, pp2 = _avg_dist_norm(pred["pts3d1"], pred["pts3d2"], v1, v2)
+    gp1, gp2 = _avg_dist_norm(gt["pts1"], gt["pts2"], v1, v2)
+    total = pred["pts3d1"].new_zeros(())
+    parts = {}
+    for k, (pp, gp, m, c) in enumerate(((pp1, gp1, gt["valid1"], pred["conf1"]), (pp2, gp2, gt["valid2"], pred["conf2"])), 1):
+        if m.any():
+            l = (pp[m] - gp[m]).norm(dim=-1)  # L21: Euclidean distance per pixel
+            conf = c[m]
+            cl = (l * conf - alpha * torch.log(conf)).mean()
+            parts[f"regr{k}"] = float(l.mean())
+            total = total + cl
+    return total, parts
+
+
+def sample_matches(m1, m2, mdyn, npos: int, dyn_ratio: float, rng: np.random.Generator):
+    """Pick up to dyn_ratio*npos dynamic and (1-dyn_ratio)*npos static correspondences."""
+    dyn_idx = np.nonzero(mdyn)[0]
+    sta_idx = np.nonzero(~mdyn)[0]
+    n_dyn = min(len(dyn_idx), int(round(dyn_ratio * npos)))
+    n_sta = min(len(sta_idx), int(round((1 - dyn_ratio) * npos)))
+    pick = np.concatenate([rng.choice(dyn_idx, n_dyn, replace=False) if n_dyn else np.zeros(0, np.int64),
+                           rng.choice(sta_idx, n_sta, replace=False) if n_sta else np.zeros(0, np.int64)])
+    return m1[pick], m2[pick], mdyn[pick]
+
+
+def infonce_pair(d1, d2, c1, c2, i1, i2, neg1, neg2, temperature, match_conf, conf_alpha):
+    """One pair. d1, d2: [HW, D] unit descriptors; c1, c2: [HW] desc confidences;
+    i1, i2: [P] matched flat indices; neg1, neg2: extra negative indices.
+    Proper InfoNCE: -log softmax over view-2 candidates - log softmax over view-1 candidates."""
+    a = d1[torch.cat([i1, neg1])]
+    b = d2[torch.cat([i2, neg2])]
+    P = i1.shape[0]
+    sim = a @ b.T / temperature  # [P+n1, P+n2]
+    pos = sim[torch.arange(P), torch.arange(P)]
+    loss = -(pos - torch.logsumexp(sim[:P], dim=1)) - (pos - torch.logsumexp(sim[:, :P], dim=0))
+    if match_conf:
+        conf = 0.5 * (c1[i1] + c2[i2])
+        loss = loss * conf - conf_alpha * torch.log(conf)
+    return loss
+
+
+def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
+    B = pred["desc1"].shape[0]
+    D = pred["desc1"].shape[-1]
+    d1 = pred["desc1"].reshape(B, -1, D)
+    d2 = pred["desc2"].reshape(B, -1, D)
+    c1 = pred["desc_conf1"].reshape(B, -1)
+    c2 = pred["desc_conf2"].reshape(B, -1)
+    HW = d1.shape[1]
+    stat, dyn = [], []
+    for b in range(B):
+        m1, m2, md = sample_matches(batch["m1"][b], batch["m2"][b], batch["mdyn"][b], cfg.npos, cfg.dyn_ratio, rng)
+        if len(m1) == 0:
+            continue
+        npad = max(0, cfg.npos - len(m1))
+        # pad with negatives: random pixels not among the sampled ones
+        n1 = rng.choice(np.setdiff1d(np.arange(HW), m1), min(npad, HW - len(np.unique(m1))), replace=False)
+        n2 = rng.choice(np.setdiff1d(np.arange(HW), m2), min(npad, HW - len(np.unique(m2))), replace=False)
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.int64))
+        l = infonce_pair(d1[b], d2[b], c1[b], c2[b], t(m1), t(m2), t(n1), t(n2), cfg.temperature,
+                         cfg.match_conf, cfg.match_conf_alpha)
+        mdt = torch.as_tensor(md)
+        stat.append(l[~mdt])
+        dyn.append(l[mdt])
+    zero = d1.new_zeros(())
+    ls = torch.cat(stat) if stat else d1.new_zeros(0)
+    ld = torch.cat(dyn) if dyn else d1.new_zeros(0)
+    return (ls.mean() if ls.numel() else zero), (ld.mean() if ld.numel() else zero), int(ls.numel()), int(ld.numel())
+
+
+def balanced_bce(logits, target, valid):
+    """Positives and negatives weighted 1/2 each (per view), over valid pixels."""
+    x = logits[valid]
+    y = target[valid].float()
+    if x.numel() == 0:
+        return logits.new_zeros(())
+    l = F.binary_cross_entropy_with_logits(x, y, reduction="none")
+    npos, nneg = y.sum(), (1 - y).sum()
+    loss = logits.new_zeros(())
+    if npos > 0:
+        loss = loss + 0.5 * (l * y).sum() / npos
+    if nneg > 0:
+        loss = loss + 0.5 * (l * (1 - y)).sum() / nneg
+    if npos == 0 or nneg == 0:
+        loss = loss * 2
+    return loss
+
+
+def total_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
+    regr, parts = conf_regression_loss(pred, batch, cfg.conf_alpha)
+    ls, ld, ns, nd = matching_loss(pred, batch, cfg, rng)
+    vis = pred["desc1"].new_zeros(())
+    if "vis1" in pred:
+        vis = balanced_bce(pred["vis1"], batch["vis1"], batch["valid1"]) + balanced_bce(pred["vis2"], batch["vis2"], batch["valid2"])
+    total = regr + cfg.w_static * ls + cfg.w_dynamic * ld + cfg.w_vis * vis
+    logs = {"total": float(total), "conf_regr": float(regr), "match_static": float(ls), "match_dynamic": float(ld),
+            "vis": float(vis), "n_static": ns, "n_dynamic": nd, **parts}
+    return total, logs

@@ -1,0 +1,202 @@
+"""Train / fine-tune PointSt3R on a pointst3r-synth dataset.
+
+  python -m pointst3r_net train --data SYNTH_DIR --out RUN_DIR [--config small] [--init CKPT]
+
+Pairs: a random video, a temporal stride drawn with probability growing linearly with the stride
+(default strides 10,30,...,170; short videos use 9 strides spread over 1..T-1), random order.
+Augmentation: random crop (70-100 %, model aspect ratio) resized to the input size, colour jitter.
+Losses: see losses.py. Checkpoints (RUN_DIR/last.pth, every --save-every steps and at the end)
+hold the model under the official key names plus optimiser, step and loss history; --resume
+continues from RUN_DIR/last.pth bit-for-bit (every step's randomness derives from (seed, step)).
+RUN_DIR/loss.png and RUN_DIR/losses.jsonl record the loss curve.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint, model_args_string, read_checkpoint, load_state_dict_into
+from .config import get_config
+from .data import SynthDataset, load_pair
+from .losses import LossConfig, total_loss
+from .model import PointSt3RNet, build_model, normalise_image
+
+DEFAULT_STRIDES = "10,30,50,70,90,110,130,150,170"
+
+
+def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None):
+    items = []
+    for b in range(batch_size):
+        if fixed is not None:
+            vid, i, j = fixed[b % len(fixed)]
+            items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, vid=vid, ij=(i, j)))
+        else:
+            items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment))
+    img1 = torch.from_numpy(np.stack([it["img1"] for it in items])).permute(0, 3, 1, 2)
+    img2 = torch.from_numpy(np.stack([it["img2"] for it in items])).permute(0, 3, 1, 2)
+    batch = {"img1": normalise_image(img1), "img2": normalise_image(img2)}
+    for k in ("pts1", "pts2"):
+        batch[k] = torch.from_numpy(np.stack([it[k] for it in items]))
+    for k in ("valid1", "valid2", "vis1", "vis2"):
+        batch[k] = torch.from_numpy(np.stack([it[k] for it in items]))
+    for k in ("m1", "m2", "mdyn"):
+        batch[k] = [it[k] for it in items]
+    batch["meta"] = [it["meta"] for it in items]
+    return batch
+
+
+def lr_at(step, total, lr, lr_min, warmup):
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    p = (step - warmup) / max(1, total - warmup)
+    return lr_min + 0.5 * (lr - lr_min) * (1 + math.cos(math.pi * min(1.0, p)))
+
+
+def plot_losses(history, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not history:
+        return
+    steps = [h["step"] for h in history]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for key in ("total", "conf_regr", "match_static", "match_dynamic", "vis"):
+        ax.plot(steps, [h[key] for h in history], label=key)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title("PointSt3R training loss")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def save_ckpt(path, net, opt, step, history, args_dict):
+    tmp = Path(str(path) + ".tmp")
+    torch.save({"model": net.state_dict(), "args": {"model": model_args_string(net.cfg)},
+                "config": net.cfg.to_dict(), "optimizer": opt.state_dict(), "step": step,
+                "history": history, "train_args": args_dict}, tmp)
+    os.replace(tmp, path)
+
+
+def train(args) -> dict:
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = SynthDataset(args.data)
+    cfg = get_config(args.config, has_vis=not args.no_vis)
+    torch.manual_seed(args.seed)
+    net = build_model(cfg)
+    if args.init:
+        rep = load_checkpoint(net, args.init)
+        print(rep.summary())
+    freeze = args.freeze_encoder if args.freeze_encoder is not None else bool(args.init)
+    for n, p in net.named_parameters():
+        if freeze and n.startswith(("patch_embed", "enc_blocks", "enc_norm")):
+            p.requires_grad_(False)
+    params = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
+    lcfg = LossConfig(npos=args.npos, dyn_ratio=args.dyn_ratio, temperature=args.temperature,
+                      w_static=args.w_static, w_dynamic=args.w_dynamic, w_vis=args.w_vis)
+    strides = [int(s) for s in args.strides.split(",")]
+    start, history = 0, []
+    last = out / "last.pth"
+    if args.resume:
+        if not last.is_file():
+            raise SystemExit(f"error: --resume but {last} does not exist")
+        ck = torch.load(last, map_location="cpu", weights_only=True)
+        load_state_dict_into(net, ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start, history = int(ck["step"]), list(ck["history"])
+        print(f"resumed from {last} at step {start}")
+    elif last.exists() and not args.force:
+        raise SystemExit(f"error: {last} exists: use --resume to continue or --force to start over")
+    fixed = None
+    if args.overfit:
+        rng0 = np.random.default_rng([args.seed, 0])
+        b0 = make_batch(ds, rng0, cfg, args.batch, strides, augment=False)
+        fixed = b0["meta"]
+    net.train()
+    t0 = time.time()
+    log_f = open(out / "losses.jsonl", "a")
+    for step in range(start, args.steps):
+        rng = np.random.default_rng([args.seed, step])
+        torch.manual_seed(args.seed * 1_000_003 + step)
+        batch = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args.steps, args.lr, args.lr_min, args.warmup)
+        pred = net(batch["img1"], batch["img2"])
+        loss, logs = total_loss(pred, batch, lcfg, rng)
+        if not torch.isfinite(loss):
+            raise RuntimeError(f"non-finite loss at step {step}: {logs}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, args.clip)
+        opt.step()
+        logs.update(step=step, lr=opt.param_groups[0]["lr"], time=round(time.time() - t0, 2))
+        history.append(logs)
+        log_f.write(json.dumps(logs) + "\n")
+        log_f.flush()
+        if step % args.log_every == 0 or step == args.steps - 1:
+            print(f"step {step} loss {logs['total']:.4f} regr {logs['conf_regr']:.4f} "
+                  f"mS {logs['match_static']:.3f} mD {logs['match_dynamic']:.3f} vis {logs['vis']:.3f}", flush=True)
+        if (step + 1) % args.save_every == 0 or step == args.steps - 1:
+            save_ckpt(last, net, opt, step + 1, history, vars(args))
+            plot_losses(history, out / "loss.png")
+    log_f.close()
+    if start >= args.steps:
+        plot_losses(history, out / "loss.png")
+    return {"history": history, "out": str(out)}
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="python -m pointst3r_net train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="pointst3r-synth dataset root (dataset.json)")
+    ap.add_argument("--out", required=True, help="run directory (checkpoints, loss curve)")
+    ap.add_argument("--config", default="small", choices=["small", "full", "tiny"])
+    ap.add_argument("--init", help="initial weights (MASt3R/PointSt3R .pth); freezes the encoder by default")
+    ap.add_argument("--freeze-encoder", dest="freeze_encoder", action="store_true", default=None)
+    ap.add_argument("--train-encoder", dest="freeze_encoder", action="store_false")
+    ap.add_argument("--no-vis", action="store_true")
+    ap.add_argument("--steps", type=int, default=10000)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=5e-5)
+    ap.add_argument("--lr-min", type=float, default=1e-6)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--weight-decay", type=float, default=0.05)
+    ap.add_argument("--clip", type=float, default=1.0)
+    ap.add_argument("--npos", type=int, default=4096)
+    ap.add_argument("--dyn-ratio", type=float, default=0.95)
+    ap.add_argument("--temperature", type=float, default=0.05)
+    ap.add_argument("--w-static", type=float, default=0.075)
+    ap.add_argument("--w-dynamic", type=float, default=0.075)
+    ap.add_argument("--w-vis", type=float, default=1.0)
+    ap.add_argument("--strides", default=DEFAULT_STRIDES)
+    ap.add_argument("--no-aug", action="store_true")
+    ap.add_argument("--overfit", action="store_true", help="repeat the first batch (no augmentation): debugging")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is much faster on a loaded machine)")
+    ap.add_argument("--save-every", type=int, default=500)
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--force", action="store_true")
+    return ap
+
+
+def main(argv=None):
+    train(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()
