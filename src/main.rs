@@ -10,6 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use pointst3r::data::{self, Format};
 use pointst3r::eval::{self, PredictionWriter, PredictionsFile, StaticTracker, Tracker};
 use pointst3r::metrics::QueryMode;
+use pointst3r::runtime::{Bundle, ModelTracker, Network};
 use pointst3r::{synth, viz};
 
 #[derive(Parser)]
@@ -100,8 +101,11 @@ struct EvalArgs {
     #[arg(long, value_enum, default_value = "first")]
     query_mode: QueryMode,
     /// A built-in tracker: `static` predicts the query position, visible, in every frame.
-    #[arg(long, value_parser = ["static"], conflicts_with = "predictions", required_unless_present = "predictions")]
+    #[arg(long, value_parser = ["static"], conflicts_with_all = ["predictions", "model"], required_unless_present_any = ["predictions", "model"])]
     tracker: Option<String>,
+    /// Track with a model bundle (a folder with model.json) on the Rust runtime.
+    #[arg(long, conflicts_with = "predictions")]
+    model: Option<PathBuf>,
     /// Score a tracker's predictions (an .npz in the layout of the README).
     #[arg(long)]
     predictions: Option<PathBuf>,
@@ -286,7 +290,18 @@ fn cmd_synth(a: SynthArgs) -> Result<()> {
         for i in 0..ds.len() {
             let video = ds.video(i)?;
             let out = a.out.join(&video.name).join("preview.gif");
-            draw_video(&video, ds.path(), &out, &viz::Style { scale: 0.5, ..Default::default() }, 64, 10, 6)?;
+            draw_video(
+                &video,
+                ds.path(),
+                &out,
+                &viz::Style {
+                    scale: 0.5,
+                    ..Default::default()
+                },
+                64,
+                10,
+                6,
+            )?;
             pb.inc(1);
         }
         pb.finish_and_clear();
@@ -319,7 +334,22 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     }
     let ds = data::open(ds_path, a.dataset.format)
         .with_context(|| format!("opening dataset {}", ds_path.display()))?;
+    let mp = indicatif::MultiProgress::new();
     let mut tracker: Box<dyn Tracker> = match (&a.tracker, &a.predictions) {
+        _ if a.model.is_some() => {
+            let dir = a.model.as_deref().expect("checked");
+            let bundle = Bundle::open(dir)
+                .with_context(|| format!("opening model bundle {}", dir.display()))?;
+            let mut t = ModelTracker::new(Network::load(&bundle)?);
+            let pairs = mp.add(ProgressBar::new_spinner());
+            pairs.set_style(
+                ProgressStyle::with_template("{spinner} {pos} frame pairs decoded ({per_sec})")
+                    .expect("valid template"),
+            );
+            let p = pairs.clone();
+            t.on_pair(move || p.inc(1));
+            Box::new(t)
+        }
         (_, Some(p)) => Box::new(
             PredictionsFile::open(p)
                 .with_context(|| format!("opening predictions {}", p.display()))?,
@@ -332,7 +362,7 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         .as_deref()
         .map(PredictionWriter::create)
         .transpose()?;
-    let pb = bar(ds.len() as u64, "eval");
+    let pb = mp.add(bar(ds.len() as u64, "eval"));
     let report = eval::evaluate(
         ds.as_ref(),
         tracker.as_mut(),

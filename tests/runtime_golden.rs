@@ -12,7 +12,10 @@ fn golden() -> PathBuf {
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 fn rgb(frames: &ndarray::ArrayD<f32>, t: usize) -> image::RgbImage {
@@ -44,7 +47,10 @@ fn descriptors_match_pytorch() {
     let e2 = max_diff(out.desc2(), d2.as_slice().unwrap());
     let ev = max_diff(out.vis1().unwrap(), v1.as_slice().unwrap());
     eprintln!("max abs diff: desc1 {e1:e}, desc2 {e2:e}, vis1 {ev:e}");
-    assert!(e1 < 1e-4 && e2 < 1e-4 && ev < 1e-4, "desc1 {e1}, desc2 {e2}, vis1 {ev}");
+    assert!(
+        e1 < 1e-4 && e2 < 1e-4 && ev < 1e-4,
+        "desc1 {e1}, desc2 {e2}, vis1 {ev}"
+    );
 }
 
 #[test]
@@ -58,10 +64,15 @@ fn tracks_match_the_reference_tracker() {
     let visible = z.read_bool("visible", 2).unwrap();
     let margin = z.read_f32("sim_margin", 2).unwrap();
     let t_len = frames.shape()[0];
-    let tokens: Vec<_> = (0..t_len).map(|t| tracker.network().encode(&rgb(&frames, t)).unwrap()).collect();
+    let tokens: Vec<_> = (0..t_len)
+        .map(|t| tracker.network().encode(&rgb(&frames, t)).unwrap())
+        .collect();
     // Golden queries are (t, x, y) in network pixels (centres at integers); frames are at the
     // network's size, so raster coordinates are those + 0.5.
-    let q: Vec<[f32; 3]> = queries.outer_iter().map(|r| [r[0], r[1] + 0.5, r[2] + 0.5]).collect();
+    let q: Vec<[f32; 3]> = queries
+        .outer_iter()
+        .map(|r| [r[0], r[1] + 0.5, r[2] + 0.5])
+        .collect();
     let pred = tracker.track(&tokens, (64, 48), &q).unwrap();
     let (mut same, mut compared) = (0, 0);
     for i in 0..q.len() {
@@ -72,9 +83,16 @@ fn tracks_match_the_reference_tracker() {
                     && (pred.tracks[[i, t, 1]] - 0.5 - want[[i, t, 1]]).abs() < 1e-4;
                 same += usize::from(ok);
             }
-            assert_eq!(!pred.occluded[[i, t]], visible[[i, t]], "visibility of query {i} frame {t}");
+            assert_eq!(
+                !pred.occluded[[i, t]],
+                visible[[i, t]],
+                "visibility of query {i} frame {t}"
+            );
         }
     }
     assert!(compared > 0);
-    assert_eq!(same, compared, "identical argmax on every point with a clear margin");
+    assert_eq!(
+        same, compared,
+        "identical argmax on every point with a clear margin"
+    );
 }

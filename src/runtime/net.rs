@@ -94,10 +94,13 @@ impl Network {
     pub fn load(bundle: &Bundle) -> Result<Self> {
         let m = bundle.manifest();
         let graph = |name: &str| -> Result<(PathBuf, &super::bundle::GraphSpec)> {
-            let spec = m
-                .graphs
-                .get(name)
-                .ok_or_else(|| Error::field(bundle.manifest_path(), "graphs", format!("no `{name}` graph")))?;
+            let spec = m.graphs.get(name).ok_or_else(|| {
+                Error::field(
+                    bundle.manifest_path(),
+                    "graphs",
+                    format!("no `{name}` graph"),
+                )
+            })?;
             Ok((bundle.dir().join(&spec.file), spec))
         };
         let (epath, espec) = graph("encoder")?;
@@ -119,7 +122,8 @@ impl Network {
             desc1,
             desc2: pos("desc2").expect("validated by Bundle::open"),
             vis1: pos("vis1"),
-            planar: dspec.outputs[desc1].shape[1] == m.desc_dim && dspec.outputs[desc1].shape[3] != m.desc_dim,
+            planar: dspec.outputs[desc1].shape[1] == m.desc_dim
+                && dspec.outputs[desc1].shape[3] != m.desc_dim,
         };
         Ok(Network {
             bundle: bundle.clone(),
@@ -162,7 +166,12 @@ impl Network {
         let img = if frame.dimensions() == (self.width, self.height) {
             frame
         } else {
-            resized = image::imageops::resize(frame, self.width, self.height, image::imageops::FilterType::Lanczos3);
+            resized = image::imageops::resize(
+                frame,
+                self.width,
+                self.height,
+                image::imageops::FilterType::Lanczos3,
+            );
             &resized
         };
         let mut input = vec![0f32; 3 * h * w];
@@ -189,7 +198,10 @@ impl Network {
             .map_err(|e| tract_err(&dpath, "decoder failed", e))?;
         for (i, v) in values.iter().enumerate() {
             if v.datum_type() != f32::datum_type() {
-                return Err(Error::format(&dpath, format!("output {i} is {:?}, expected f32", v.datum_type())));
+                return Err(Error::format(
+                    &dpath,
+                    format!("output {i} is {:?}, expected f32", v.datum_type()),
+                ));
             }
         }
         Ok(PairOutputs {

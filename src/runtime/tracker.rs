@@ -63,7 +63,12 @@ impl ModelTracker {
 
     /// Number of decoder runs tracking `queries` on a `frames`-frame video takes.
     pub fn pairs_needed(queries: &QuerySet, frames: usize) -> usize {
-        let mut qf: Vec<usize> = queries.query_points.column(0).iter().map(|t| t.round_ties_even() as usize).collect();
+        let mut qf: Vec<usize> = queries
+            .query_points
+            .column(0)
+            .iter()
+            .map(|t| t.round_ties_even() as usize)
+            .collect();
         qf.sort_unstable();
         qf.dedup();
         qf.len() * frames.saturating_sub(1)
@@ -71,7 +76,12 @@ impl ModelTracker {
 
     /// Tracks queries given as (t, x, y) raster pixels of `frames`-sized frames, with the frames'
     /// tokens already computed. Returns tracks `[n, T, 2]`, occluded `[n, T]`.
-    pub fn track(&mut self, tokens: &[Tokens], frame_size: (u32, u32), queries_txy: &[[f32; 3]]) -> Result<Prediction> {
+    pub fn track(
+        &mut self,
+        tokens: &[Tokens],
+        frame_size: (u32, u32),
+        queries_txy: &[[f32; 3]],
+    ) -> Result<Prediction> {
         let t_len = tokens.len();
         let n = queries_txy.len();
         let (fw, fh) = (f64::from(frame_size.0), f64::from(frame_size.1));
@@ -84,11 +94,17 @@ impl ModelTracker {
         let mut groups: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
         for (i, q) in queries_txy.iter().enumerate() {
             if !q.iter().all(|v| v.is_finite()) {
-                return Err(Error::Invalid(format!("query {i} ({}, {}, {}) is not finite", q[0], q[1], q[2])));
+                return Err(Error::Invalid(format!(
+                    "query {i} ({}, {}, {}) is not finite",
+                    q[0], q[1], q[2]
+                )));
             }
             let t = q[0].round_ties_even();
             if t < 0.0 || t as usize >= t_len {
-                return Err(Error::Invalid(format!("query {i} is at frame {}, the video has {t_len}", q[0])));
+                return Err(Error::Invalid(format!(
+                    "query {i} is at frame {}, the video has {t_len}",
+                    q[0]
+                )));
             }
             groups.entry(t as usize).or_default().push(i);
         }
@@ -100,7 +116,10 @@ impl ModelTracker {
                 .iter()
                 .map(|&i| {
                     let q = queries_txy[i];
-                    ((f64::from(q[1]) * sx - 0.5) as f32, (f64::from(q[2]) * sy - 0.5) as f32)
+                    (
+                        (f64::from(q[1]) * sx - 0.5) as f32,
+                        (f64::from(q[2]) * sy - 0.5) as f32,
+                    )
                 })
                 .collect();
             for &i in rows {
