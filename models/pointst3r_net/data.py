@@ -4,7 +4,8 @@ Dense supervision between frames i and j follows docs/formats.md exactly: for pi
 frame i with finite depth z and object k: X_cam = z K_i^-1 (p_x+0.5, p_y+0.5, 1),
 X_world = inv(w2c_i) X_cam, X_obj = inv(pose_i[k]) X_world, X'_world = pose_j[k] X_obj,
 X'_cam = w2c_j X'_world, projected with K_j; visible in j iff it lands in the frame and
-|depth[j, q] - z'| <= relative z' + absolute at its nearest pixel centre q.
+|depth[j, q] - z'| <= relative z' + absolute at its nearest pixel centre q, with relative /
+absolute from `correspondence_tolerance` (not the tracks' exact `occlusion_tolerance`).
 
 A training view is a crop of a frame resized to the model's input size: the crop changes the
 intrinsics (raster convention) and depth / object ids are resampled by nearest pixel centre.
@@ -22,6 +23,10 @@ from PIL import Image
 class DataError(ValueError):
     pass
 
+
+# generator defaults (src/synth/mod.rs CORRESPONDENCE_RELATIVE / _ABSOLUTE, docs/formats.md)
+CORRESPONDENCE_RELATIVE = 0.03
+CORRESPONDENCE_ABSOLUTE = 0.01
 
 REQUIRED_KEYS = ("intrinsics", "extrinsics_w2c", "depth", "object_id", "object_poses")
 
@@ -41,9 +46,18 @@ class SynthDataset:
         self.videos = list(meta["videos"])
         if not self.videos:
             raise DataError(f"{meta_path}: field 'videos' is empty")
-        tol = meta.get("occlusion_tolerance", {})
-        self.rel = float(tol.get("relative", 1e-4))
-        self.abs = float(tol.get("absolute", 1e-4))
+        # Dense correspondences use the z-buffer test with `correspondence_tolerance` (formats.md),
+        # NOT the exact-surface `occlusion_tolerance` (1e-4) of the tracks: depth is float16
+        # (relative precision 2^-11) and the nearest pixel centre is up to half a pixel from the
+        # projection, so 1e-4 marks most truly visible correspondences occluded (measured on the
+        # train preset: 3-65 %, median ~4 %, of valid pixels visible instead of 50-99 %).
+        # Datasets written before the key existed get the generator's constants (0.03, 0.01 m).
+        tol = meta.get("correspondence_tolerance", {})
+        self.rel = float(tol.get("relative", CORRESPONDENCE_RELATIVE))
+        self.abs = float(tol.get("absolute", CORRESPONDENCE_ABSOLUTE))
+        occ = meta.get("occlusion_tolerance", {})
+        self.occ_rel = float(occ.get("relative", 1e-4))
+        self.occ_abs = float(occ.get("absolute", 1e-4))
         self.width, self.height, self.frames = int(meta["width"]), int(meta["height"]), int(meta["frames"])
         self._cache: dict = {}
 

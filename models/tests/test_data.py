@@ -1,8 +1,10 @@
+import json
+
 import numpy as np
 import pytest
 
-from pointst3r_net.data import (DataError, SynthDataset, feasible_strides, load_pair, make_view, pair_targets,
-                                sample_pair)
+from pointst3r_net.data import (DataError, SynthDataset, correspondences, feasible_strides, load_pair, make_view,
+                                pair_targets, sample_pair)
 from synth_fixture import write_dataset
 
 
@@ -66,3 +68,40 @@ def test_load_pair_and_errors(ds, tmp_path):
     (tmp_path / "dataset.json").write_text('{"format": "other", "version": 1}')
     with pytest.raises(DataError, match="'format'"):
         SynthDataset(tmp_path)
+
+
+def _slanted_plane_view(W, H, t, n=(0.3, 0.1, 1.0), d=3.0):
+    """Camera translated by t (world = camera-0 frame), looking at the plane n.X = d: depth float16."""
+    from pointst3r_net.data import View
+    K = np.array([W * 0.9, W * 0.9, W / 2, H / 2])
+    uu, vv = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([(uu - K[2]) / K[0], (vv - K[3]) / K[1], np.ones_like(uu)], -1)
+    n = np.asarray(n, float)
+    z = (d - n @ np.asarray(t, float)) / (rays @ n)  # ray z-component is 1
+    w2c = np.eye(4)
+    w2c[:3, 3] = -np.asarray(t, float)
+    rgb = np.zeros((H, W, 3), np.uint8)
+    return View(rgb, z.astype(np.float16).astype(np.float32), np.zeros((H, W), np.uint8), K, w2c,
+                np.eye(4)[None])
+
+
+def test_visibility_uses_correspondence_tolerance(ds, tmp_path):
+    """Regression: dense visibility used the 1e-4 `occlusion_tolerance` (meant for the exact
+    track test) instead of `correspondence_tolerance`, so on slanted surfaces (float16 depth,
+    nearest pixel centre) most visible correspondences were marked occluded: no matches, noise
+    visibility targets."""
+    # the fixture's dataset.json has no correspondence_tolerance: generator defaults
+    assert (ds.rel, ds.abs) == (0.03, 0.01)
+    root = write_dataset(tmp_path / "d", n_videos=1, T=2, W=16, H=12)
+    meta = json.loads((root / "dataset.json").read_text())
+    meta["correspondence_tolerance"] = {"relative": 0.05, "absolute": 0.02}
+    (root / "dataset.json").write_text(json.dumps(meta))
+    d2 = SynthDataset(root)
+    assert (d2.rel, d2.abs) == (0.05, 0.02)
+    # a slanted plane seen from two nearby cameras, nothing in front: everything in frame is visible
+    vi, vj = _slanted_plane_view(64, 48, (0, 0, 0)), _slanted_plane_view(64, 48, (0.15, 0.05, 0.1))
+    c = correspondences(vi, vj, ds.rel, ds.abs)
+    assert c["inframe"].sum() > 0.5 * c["valid"].sum()
+    assert c["visible"].sum() / c["inframe"].sum() > 0.99
+    tight = correspondences(vi, vj, 1e-4, 1e-4)  # the old (wrong) tolerance loses most of them
+    assert tight["visible"].sum() / tight["inframe"].sum() < 0.5

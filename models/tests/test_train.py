@@ -87,3 +87,45 @@ def test_evaluate_runs(data):
     res = evaluate(build_model(get_config("tiny")), SynthDataset(data), pairs=2, points=32)
     assert 0 <= res["all"] <= 100 and res["n_static"] + res["n_dynamic"] > 0
     assert res["vis_acc"] is not None
+
+
+def _match_accuracy(net, batch, px=1.5):
+    """Fraction of supervised matches of view 1 whose nearest view-2 descriptor is within px."""
+    net.eval()
+    with torch.no_grad():
+        p = net(batch["img1"], batch["img2"], pointmap=False)
+    net.train()
+    W = net.cfg.width
+    hits = []
+    for b in range(len(batch["m1"])):
+        d1 = p["desc1"][b].reshape(-1, p["desc1"].shape[-1])
+        d2 = p["desc2"][b].reshape(-1, p["desc2"].shape[-1])
+        m1, m2 = torch.as_tensor(batch["m1"][b]), torch.as_tensor(batch["m2"][b])
+        am = (d1[m1] @ d2.T).argmax(1)
+        hits.append((torch.hypot((am % W - m2 % W).float(), (am // W - m2 // W).float()) <= px).float())
+    return float(torch.cat(hits).mean())
+
+
+def test_overfit_one_pair_learns_matching_and_visibility(data, tmp_path):
+    """Pipeline sanity (correspondence index order, view order, desc normalisation, conf
+    weighting): on one fixed pair the tiny model's nearest-descriptor matches become right and the
+    visibility BCE falls well below chance (2 ln 2). A random model matches ~0 % (chance ~0.3 %)."""
+    from pointst3r_net.data import SynthDataset
+    from pointst3r_net.train import make_batch
+
+    res = train(_args(data, tmp_path / "one", "--steps", "120", "--overfit", "--batch", "1", "--npos", "1024",
+                      "--lr", "2e-3", "--warmup", "5"))
+    cfg = get_config("tiny")
+    ds = SynthDataset(data)
+    batch = make_batch(ds, np.random.default_rng([0, 0]), cfg, 1, [10, 30, 50, 70, 90, 110, 130, 150, 170],
+                       augment=False)
+    net0 = build_model(cfg)
+    net = build_model(cfg)
+    load_checkpoint(net, tmp_path / "one" / "last.pth")
+    acc0, acc = _match_accuracy(net0, batch, 4.0), _match_accuracy(net, batch, 4.0)
+    acc1 = _match_accuracy(net, batch, 1.5)
+    h = res["history"]
+    # chance within 4 px is ~5 %, within 1.5 px ~0.3 % (smooth fixture textures: 1.5 px is hard)
+    assert acc0 < 0.1 and acc > 0.3 and acc1 > 0.2, (acc0, acc, acc1)
+    assert np.mean([x["vis"] for x in h[-5:]]) < 0.7 * 2 * np.log(2), [x["vis"] for x in h]
+    assert np.mean([x["match_static"] + x["match_dynamic"] for x in h[-5:]]) < 0.5 * (h[0]["match_static"] + h[0]["match_dynamic"])
