@@ -6,12 +6,14 @@
 pub mod data;
 pub mod error;
 pub mod eval;
+pub mod frames;
 pub mod matcher;
 pub mod metrics;
 pub mod npz;
 pub mod pickle;
 pub mod runtime;
 pub mod synth;
+pub mod track_io;
 pub mod viz;
 
 pub use error::{Error, Result};

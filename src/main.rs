@@ -9,8 +9,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use pointst3r::data::{self, Format};
 use pointst3r::eval::{self, PredictionWriter, PredictionsFile, StaticTracker, Tracker};
+use pointst3r::frames::FrameSource;
 use pointst3r::metrics::QueryMode;
-use pointst3r::runtime::{Bundle, ModelTracker, Network};
+use pointst3r::runtime::{Bundle, ModelTracker, Network, PointTracker, TrackerOptions};
+use pointst3r::track_io;
 use pointst3r::{synth, viz};
 
 #[derive(Parser)]
@@ -32,6 +34,51 @@ enum Command {
     Eval(EvalArgs),
     /// Draw a dataset's ground-truth tracks over its frames (animated GIF or PNG strip).
     Show(ShowArgs),
+    /// Track points through a video (a folder of frames or a video file) with a model bundle.
+    Track(TrackArgs),
+}
+
+#[derive(Args)]
+struct TrackArgs {
+    /// Model bundle (a folder with model.json); default: the committed models/pointst3r-small.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// A folder of JPEG/PNG frames (name order) or a video file (decoded by ffmpeg).
+    #[arg(long)]
+    frames: PathBuf,
+    /// Queries: a CSV of `t,x,y` rows, raster pixels of the original frames.
+    #[arg(long, conflicts_with = "grid", required_unless_present = "grid")]
+    queries: Option<PathBuf>,
+    /// Queries: an N x N grid over frame --grid-frame.
+    #[arg(long)]
+    grid: Option<usize>,
+    /// The frame the --grid queries start in.
+    #[arg(long, default_value_t = 0, requires = "grid")]
+    grid_frame: usize,
+    /// Tracks output: .csv, .json or .npz (layouts in the README).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Overlay picture: an animated .gif, or a folder to fill with one PNG per frame.
+    #[arg(long)]
+    viz: Option<PathBuf>,
+    /// Also output each point's 3D position in the query frame's camera (runs the pointmap graph).
+    #[arg(long = "3d")]
+    three_d: bool,
+    /// Sub-pixel refinement of each match (off in the paper's procedure).
+    #[arg(long)]
+    refine: bool,
+    /// Pairs in flight at once (default: the number of cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Trail length in the overlay, in frames.
+    #[arg(long, default_value_t = 8)]
+    trail: usize,
+    /// Frames per second of the overlay GIF.
+    #[arg(long, default_value_t = 10)]
+    fps: u32,
+    /// Replace output files that already exist.
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Args)]
@@ -101,11 +148,18 @@ struct EvalArgs {
     #[arg(long, value_enum, default_value = "first")]
     query_mode: QueryMode,
     /// A built-in tracker: `static` predicts the query position, visible, in every frame.
-    #[arg(long, value_parser = ["static"], conflicts_with_all = ["predictions", "model"], required_unless_present_any = ["predictions", "model"])]
+    #[arg(long, value_parser = ["static"], conflicts_with_all = ["predictions", "model"])]
     tracker: Option<String>,
-    /// Track with a model bundle (a folder with model.json) on the Rust runtime.
+    /// Track with a model bundle (a folder with model.json) on the Rust runtime; with no
+    /// tracker option at all, the committed models/pointst3r-small.
     #[arg(long, conflicts_with = "predictions")]
     model: Option<PathBuf>,
+    /// Sub-pixel refinement of each match (with --model).
+    #[arg(long)]
+    refine: bool,
+    /// Pairs in flight at once (with --model; default: the number of cores).
+    #[arg(long)]
+    threads: Option<usize>,
     /// Score a tracker's predictions (an .npz in the layout of the README).
     #[arg(long)]
     predictions: Option<PathBuf>,
@@ -156,6 +210,7 @@ fn main() -> ExitCode {
         Command::Synth(a) => cmd_synth(a),
         Command::Eval(a) => cmd_eval(a),
         Command::Show(a) => cmd_show(a),
+        Command::Track(a) => cmd_track(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -336,11 +391,22 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         .with_context(|| format!("opening dataset {}", ds_path.display()))?;
     let mp = indicatif::MultiProgress::new();
     let mut tracker: Box<dyn Tracker> = match (&a.tracker, &a.predictions) {
-        _ if a.model.is_some() => {
-            let dir = a.model.as_deref().expect("checked");
-            let bundle = Bundle::open(dir)
+        (None, None) => {
+            let dir = match &a.model {
+                Some(d) => d.clone(),
+                None => default_model()?,
+            };
+            let bundle = Bundle::open(&dir)
                 .with_context(|| format!("opening model bundle {}", dir.display()))?;
-            let mut t = ModelTracker::new(Network::load(&bundle)?);
+            let mut opts = TrackerOptions {
+                refine: a.refine,
+                ..TrackerOptions::default()
+            };
+            if let Some(n) = a.threads {
+                opts.threads = n.max(1);
+            }
+            let mut t = ModelTracker::load(&bundle, opts)
+                .with_context(|| format!("loading model bundle {}", dir.display()))?;
             let pairs = mp.add(ProgressBar::new_spinner());
             pairs.set_style(
                 ProgressStyle::with_template("{spinner} {pos} frame pairs decoded ({per_sec})")
@@ -348,6 +414,7 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
             );
             let p = pairs.clone();
             t.on_pair(move || p.inc(1));
+            eprintln!("tracking with {}", dir.display());
             Box::new(t)
         }
         (_, Some(p)) => Box::new(
@@ -457,5 +524,168 @@ fn draw_video(
         }
         _ => bail!("{}: the output must end in .gif or .png", out.display()),
     }
+    Ok(())
+}
+
+/// The committed default bundle: `$POINTST3R_MODEL`, else `models/pointst3r-small` of this
+/// source tree, else of the current folder.
+fn default_model() -> Result<PathBuf> {
+    if let Some(p) = std::env::var_os("POINTST3R_MODEL") {
+        return Ok(PathBuf::from(p));
+    }
+    let candidates = [
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("models/pointst3r-small"),
+        PathBuf::from("models/pointst3r-small"),
+    ];
+    candidates
+        .iter()
+        .find(|p| p.join("model.json").is_file())
+        .cloned()
+        .with_context(|| {
+            format!(
+                "no --model given and the default bundle is missing (looked in {})",
+                candidates
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        })
+}
+
+fn cmd_track(a: TrackArgs) -> Result<()> {
+    let start = std::time::Instant::now();
+    let src = FrameSource::open(&a.frames)
+        .with_context(|| format!("opening frames {}", a.frames.display()))?;
+    let size = src.size();
+    let queries = match (&a.queries, a.grid) {
+        (Some(q), _) => track_io::read_queries(q, size)
+            .with_context(|| format!("reading queries {}", q.display()))?,
+        (None, Some(n)) => {
+            if n == 0 || n > 1000 {
+                bail!("--grid {n}: give 1 to 1000 points per side");
+            }
+            track_io::grid_queries(n, a.grid_frame, size)
+        }
+        (None, None) => bail!("give --queries FILE or --grid N"),
+    };
+    let mut inputs: Vec<&Path> = vec![a.frames.as_path()];
+    if let Some(q) = &a.queries {
+        inputs.push(q);
+    }
+    if a.out.is_none() && a.viz.is_none() {
+        bail!("nothing to write: give --out tracks.csv|.json|.npz and/or --viz out.gif|DIR");
+    }
+    if let Some(o) = &a.out {
+        check_output(o, a.force, &inputs)?;
+        let ext = o.extension().and_then(|e| e.to_str()).unwrap_or("");
+        if !["csv", "json", "npz"].contains(&ext.to_ascii_lowercase().as_str()) {
+            bail!(
+                "{}: the tracks file must end in .csv, .json or .npz",
+                o.display()
+            );
+        }
+    }
+    let viz_dir = a.viz.as_ref().is_some_and(|v| {
+        v.is_dir() || v.extension().is_none_or(|e| !e.eq_ignore_ascii_case("gif"))
+    });
+    if let Some(v) = &a.viz {
+        if viz_dir {
+            if v.is_dir() && std::fs::read_dir(v)?.next().is_some() && !a.force {
+                bail!(
+                    "{}: the folder is not empty (pass --force to write into it)",
+                    v.display()
+                );
+            }
+        } else {
+            check_output(v, a.force, &inputs)?;
+        }
+    }
+    let dir = match &a.model {
+        Some(d) => d.clone(),
+        None => default_model()?,
+    };
+    let mut opts = TrackerOptions {
+        three_d: a.three_d,
+        refine: a.refine,
+        frames_hint: src.len_hint().unwrap_or(0),
+        ..TrackerOptions::default()
+    };
+    if let Some(n) = a.threads {
+        opts.threads = n.max(1);
+    }
+    let bundle =
+        Bundle::open(&dir).with_context(|| format!("opening model bundle {}", dir.display()))?;
+    let net = Network::load_with(&bundle, opts.load_options())
+        .with_context(|| format!("loading model bundle {}", dir.display()))?;
+    let loaded = start.elapsed();
+    let mut tracker = PointTracker::new(net.into(), size, &queries, opts)?;
+    let pb = match src.len_hint() {
+        Some(t) => bar(PointTracker::pairs_needed(&queries, t) as u64, "track"),
+        None => {
+            let pb = ProgressBar::new_spinner();
+            pb.set_style(
+                ProgressStyle::with_template("{spinner} {pos} frame pairs decoded ({per_sec})")
+                    .expect("valid template"),
+            );
+            pb
+        }
+    };
+    let p = pb.clone();
+    tracker.on_pair(move || p.inc(1));
+    let mut chunk = Vec::with_capacity(opts.threads);
+    for frame in src.frames()? {
+        chunk.push(frame?);
+        if chunk.len() == opts.threads {
+            tracker.push_frames(&chunk)?;
+            chunk.clear();
+        }
+    }
+    if !chunk.is_empty() {
+        tracker.push_frames(&chunk)?;
+    }
+    pb.finish_and_clear();
+    let tracks = tracker.tracks()?;
+    let secs = (start.elapsed() - loaded).as_secs_f64();
+    let frames = tracks.num_frames();
+    if let Some(o) = &a.out {
+        track_io::write_tracks(o, &tracks, &queries, size, a.three_d)
+            .with_context(|| format!("writing {}", o.display()))?;
+        eprintln!("wrote {}", o.display());
+    }
+    if let Some(v) = &a.viz {
+        let pred = tracks.to_prediction();
+        let style = viz::Style {
+            trail: a.trail,
+            ..Default::default()
+        };
+        let images = viz::render(
+            src.frames()?,
+            pred.tracks.view(),
+            pred.occluded.view(),
+            &style,
+        )?;
+        if viz_dir {
+            std::fs::create_dir_all(v).with_context(|| format!("creating {}", v.display()))?;
+            for (t, img) in images.iter().enumerate() {
+                let p = v.join(format!("{t:05}.png"));
+                img.save(&p)
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+        } else {
+            viz::write_gif(v, &images, a.fps)?;
+        }
+        eprintln!("wrote {}", v.display());
+    }
+    eprintln!(
+        "tracked {} queries through {} frames of {}x{} in {:.2} s ({:.1} frames/s; model load {:.2} s)",
+        queries.len(),
+        frames,
+        size.0,
+        size.1,
+        secs,
+        frames as f64 / secs.max(1e-9),
+        loaded.as_secs_f64()
+    );
     Ok(())
 }

@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 
 use pointst3r::npz::NpzReader;
-use pointst3r::runtime::{Bundle, ModelTracker, Network};
+use std::sync::Arc;
+
+use pointst3r::runtime::{Bundle, ModelTracker, Network, PointTracker, Query, TrackerOptions};
 
 fn golden() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models/golden")
@@ -56,7 +58,7 @@ fn descriptors_match_pytorch() {
 #[test]
 fn tracks_match_the_reference_tracker() {
     let net = Network::load(&Bundle::open(golden().join("tiny")).unwrap()).unwrap();
-    let mut tracker = ModelTracker::new(net);
+    let tracker = ModelTracker::new(net);
     let mut z = NpzReader::open(golden().join("tiny_video.npz")).unwrap();
     let frames = z.read_f32("frames", 4).unwrap();
     let queries = z.read_f32("queries", 2).unwrap();
@@ -64,16 +66,18 @@ fn tracks_match_the_reference_tracker() {
     let visible = z.read_bool("visible", 2).unwrap();
     let margin = z.read_f32("sim_margin", 2).unwrap();
     let t_len = frames.shape()[0];
-    let tokens: Vec<_> = (0..t_len)
-        .map(|t| tracker.network().encode(&rgb(&frames, t)).unwrap())
-        .collect();
+    let images: Vec<_> = (0..t_len).map(|t| rgb(&frames, t)).collect();
     // Golden queries are (t, x, y) in network pixels (centres at integers); frames are at the
     // network's size, so raster coordinates are those + 0.5.
-    let q: Vec<[f32; 3]> = queries
+    let q: Vec<Query> = queries
         .outer_iter()
-        .map(|r| [r[0], r[1] + 0.5, r[2] + 0.5])
+        .map(|r| Query {
+            t: r[0] as usize,
+            x: r[1] + 0.5,
+            y: r[2] + 0.5,
+        })
         .collect();
-    let pred = tracker.track(&tokens, (64, 48), &q).unwrap();
+    let pred = tracker.track(&images, &q).unwrap().to_prediction();
     let (mut same, mut compared) = (0, 0);
     for i in 0..q.len() {
         for t in 0..t_len {
@@ -95,4 +99,152 @@ fn tracks_match_the_reference_tracker() {
         same, compared,
         "identical argmax on every point with a clear margin"
     );
+}
+
+fn golden_video() -> (Vec<image::RgbImage>, Vec<Query>, NpzReader) {
+    let mut z = NpzReader::open(golden().join("tiny_video.npz")).unwrap();
+    let frames = z.read_f32("frames", 4).unwrap();
+    let queries = z.read_f32("queries", 2).unwrap();
+    let images = (0..frames.shape()[0]).map(|t| rgb(&frames, t)).collect();
+    let q = queries
+        .outer_iter()
+        .map(|r| Query {
+            t: r[0] as usize,
+            x: r[1] + 0.5,
+            y: r[2] + 0.5,
+        })
+        .collect();
+    (images, q, z)
+}
+
+#[test]
+fn tracks_3d_match_the_reference_tracker() {
+    let bundle = Bundle::open(golden().join("tiny")).unwrap();
+    let opts = TrackerOptions {
+        three_d: true,
+        ..TrackerOptions::default()
+    };
+    let tracker = ModelTracker::load(&bundle, opts).unwrap();
+    let (images, q, mut z) = golden_video();
+    let want = z.read_f32("tracks_3d", 3).unwrap();
+    let margin = z.read_f32("sim_margin", 2).unwrap();
+    let got = tracker.track(&images, &q).unwrap();
+    let mut worst = 0f32;
+    for i in 0..q.len() {
+        for t in 0..images.len() {
+            // The 3D point is read at the match: compare where the match is unambiguous, and
+            // always in the query frame.
+            if margin[[i, t]] > 1e-4 || t == q[i].t {
+                let p = got.get(i, t).xyz;
+                for c in 0..3 {
+                    worst = worst.max((p[c] - want[[i, t, c]]).abs());
+                }
+            }
+        }
+    }
+    eprintln!("3D max abs diff {worst:e}");
+    assert!(worst < 1e-4, "3D max abs diff {worst}");
+}
+
+#[test]
+fn streaming_equals_batch() {
+    let bundle = Bundle::open(golden().join("tiny")).unwrap();
+    let net = Arc::new(Network::load(&bundle).unwrap());
+    let (images, q, _) = golden_video();
+    let size = images[0].dimensions();
+    let run = |threads: usize, stream: bool| {
+        let opts = TrackerOptions {
+            threads,
+            ..TrackerOptions::default()
+        };
+        let mut t = PointTracker::new(net.clone(), size, &q, opts).unwrap();
+        if stream {
+            for (k, f) in images.iter().enumerate() {
+                assert_eq!(t.push_frame(f).unwrap(), k);
+                // Queries whose frame has arrived have a point in every frame so far.
+                for (i, qi) in q.iter().enumerate() {
+                    for s in 0..=k {
+                        assert_eq!(t.frame(s)[i].is_pending(), qi.t > k, "query {i} frame {s}");
+                    }
+                }
+            }
+        } else {
+            t.push_frames(&images).unwrap();
+        }
+        t.tracks().unwrap()
+    };
+    let batch = run(2, false);
+    for (threads, stream) in [(1, true), (2, true), (1, false)] {
+        let other = run(threads, stream);
+        for i in 0..q.len() {
+            for t in 0..images.len() {
+                let (a, b) = (batch.get(i, t), other.get(i, t));
+                let bits = |p: pointst3r::runtime::TrackPoint| {
+                    [p.x, p.y, p.score, p.xyz[0], p.xyz[1], p.xyz[2]].map(f32::to_bits)
+                };
+                assert!(
+                    bits(a) == bits(b) && a.visible == b.visible,
+                    "query {i} frame {t}, {threads} threads, streaming {stream}: {a:?} vs {b:?}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn tracker_rejects_bad_queries_and_frames() {
+    let bundle = Bundle::open(golden().join("tiny")).unwrap();
+    let net = Arc::new(Network::load(&bundle).unwrap());
+    let opts = TrackerOptions::default();
+    let bad = [
+        Query {
+            t: 0,
+            x: f32::NAN,
+            y: 1.0,
+        },
+        Query {
+            t: 0,
+            x: -1.0,
+            y: 1.0,
+        },
+        Query {
+            t: 0,
+            x: 1.0,
+            y: 48.5,
+        },
+    ];
+    for q in bad {
+        let e = PointTracker::new(net.clone(), (64, 48), &[q], opts)
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(e.contains("query 0"), "{e}");
+    }
+    let q = [Query {
+        t: 3,
+        x: 1.0,
+        y: 1.0,
+    }];
+    let mut t = PointTracker::new(net.clone(), (64, 48), &q, opts).unwrap();
+    let e = t
+        .push_frame(&image::RgbImage::new(32, 48))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("32x48") && e.contains("64x48"), "{e}");
+    t.push_frame(&image::RgbImage::new(64, 48)).unwrap();
+    let e = t.tracks().unwrap_err().to_string();
+    assert!(e.contains("frame 3") && e.contains("only 1 frames"), "{e}");
+    let e = PointTracker::new(
+        net,
+        (64, 48),
+        &q,
+        TrackerOptions {
+            three_d: true,
+            ..opts
+        },
+    )
+    .err()
+    .expect("no pointmap loaded")
+    .to_string();
+    assert!(e.contains("pointmap"), "{e}");
 }

@@ -107,7 +107,8 @@ def train(args) -> dict:
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
     lcfg = LossConfig(npos=args.npos, dyn_ratio=args.dyn_ratio, temperature=args.temperature,
-                      w_static=args.w_static, w_dynamic=args.w_dynamic, w_vis=args.w_vis)
+                      w_static=args.w_static, w_dynamic=args.w_dynamic, w_vis=args.w_vis,
+                      match_conf=not args.no_match_conf, match_conf_alpha=args.match_conf_alpha)
     strides = [int(s) for s in args.strides.split(",")]
     start, history = 0, []
     last = out / "last.pth"
@@ -182,6 +183,9 @@ def build_parser():
     ap.add_argument("--w-static", type=float, default=0.075)
     ap.add_argument("--w-dynamic", type=float, default=0.075)
     ap.add_argument("--w-vis", type=float, default=1.0)
+    ap.add_argument("--no-match-conf", action="store_true",
+                    help="plain InfoNCE (no descriptor-confidence weighting of the matching loss)")
+    ap.add_argument("--match-conf-alpha", type=float, default=10.0)
     ap.add_argument("--strides", default=DEFAULT_STRIDES)
     ap.add_argument("--no-aug", action="store_true")
     ap.add_argument("--overfit", action="store_true", help="repeat the first batch (no augmentation): debugging")

@@ -234,6 +234,16 @@ impl Matcher {
         &mut self.queries[i * self.channels..(i + 1) * self.channels]
     }
 
+    /// Query descriptor `i` as [`Matcher::top_k`] left it (divided by its norm).
+    pub fn query(&self, i: usize) -> &[f32] {
+        &self.queries[i * self.channels..(i + 1) * self.channels]
+    }
+
+    /// Query `i`'s `k` results from the last [`Matcher::top_k`], best first.
+    pub fn result(&self, i: usize) -> &[Match] {
+        &self.results[i * self.k..(i + 1) * self.k]
+    }
+
     /// Finds, for queries `0..n` (filled with [`Matcher::query_mut`]), the `k` best pixels of
     /// `map` by cosine similarity. Returns `[n, k]` matches, best first per query; when the
     /// map has fewer than `k` pixels the remaining slots hold `index == u32::MAX` and a score

@@ -5,5 +5,5 @@ pub mod net;
 pub mod tracker;
 
 pub use bundle::Bundle;
-pub use net::Network;
-pub use tracker::ModelTracker;
+pub use net::{LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens};
+pub use tracker::{ModelTracker, PointTracker, Query, TrackPoint, TrackerOptions, Tracks};

@@ -20,6 +20,48 @@ fn tract_err(path: &Path, what: &str, e: impl std::fmt::Display) -> Error {
 #[derive(Clone)]
 pub struct Tokens(TValue);
 
+/// Reusable tract run states, one set per worker thread: a run reuses its state instead of
+/// spawning one per call.
+pub struct Session {
+    encoder: TypedSimpleState,
+    decoder: TypedSimpleState,
+    pointmap: Option<TypedSimpleState>,
+}
+
+/// The pointmap graph's outputs for one pair (3D only).
+pub struct PointmapOutputs {
+    values: TVec<TValue>,
+    pts3d1: usize,
+    pts3d2: usize,
+}
+
+impl PointmapOutputs {
+    fn slice(&self, i: usize) -> &[f32] {
+        self.values[i]
+            .to_plain_array_view::<f32>()
+            .ok()
+            .and_then(|v| v.to_slice())
+            .expect("pointmap outputs are contiguous f32 (checked in Network::pointmap)")
+    }
+
+    /// View 1's points `[H, W, 3]` in view 1's camera frame.
+    pub fn pts3d1(&self) -> &[f32] {
+        self.slice(self.pts3d1)
+    }
+
+    /// View 2's points `[H, W, 3]`, also in view 1's camera frame.
+    pub fn pts3d2(&self) -> &[f32] {
+        self.slice(self.pts3d2)
+    }
+}
+
+/// What to load besides the encoder and decoder.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LoadOptions {
+    /// Also load the pointmap graph (3D output).
+    pub pointmap: bool,
+}
+
 /// The decoder's outputs for one pair, in the order of the bundle's `graphs.decoder.outputs`.
 pub struct PairOutputs {
     values: TVec<TValue>,
@@ -31,6 +73,8 @@ struct DecoderIndex {
     desc1: usize,
     desc2: usize,
     vis1: Option<usize>,
+    hooks1: Option<usize>,
+    hooks2: Option<usize>,
     /// Descriptor maps are `[1, C, H, W]` (planar) rather than `[1, H, W, C]`.
     planar: bool,
 }
@@ -60,11 +104,14 @@ impl PairOutputs {
     }
 }
 
-/// The loaded network.
+/// The loaded network. Shared by reference between worker threads; each worker runs it in
+/// its own [`Session`].
 pub struct Network {
     bundle: Bundle,
     encoder: Plan,
     decoder: Plan,
+    pointmap: Option<Plan>,
+    paths: [PathBuf; 3],
     index: Arc<DecoderIndex>,
     width: u32,
     height: u32,
@@ -92,6 +139,11 @@ fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
 impl Network {
     /// Loads and optimises the bundle's encoder and decoder graphs.
     pub fn load(bundle: &Bundle) -> Result<Self> {
+        Self::load_with(bundle, LoadOptions::default())
+    }
+
+    /// As [`Network::load`], with the pointmap graph too when `opts.pointmap`.
+    pub fn load_with(bundle: &Bundle, opts: LoadOptions) -> Result<Self> {
         let m = bundle.manifest();
         let graph = |name: &str| -> Result<(PathBuf, &super::bundle::GraphSpec)> {
             let spec = m.graphs.get(name).ok_or_else(|| {
@@ -118,10 +170,38 @@ impl Network {
         let decoder = load_plan(&dpath, &dec_inputs)?;
         let pos = |name: &str| dspec.outputs.iter().position(|t| t.name == name);
         let desc1 = pos("desc1").expect("validated by Bundle::open");
+        let mut pmpath = bundle.dir().join("pointmap.onnx");
+        let pointmap = if opts.pointmap {
+            let (path, pspec) = graph("pointmap")?;
+            pmpath = path;
+            let names: Vec<&str> = pspec.inputs.iter().map(|t| t.name.as_str()).collect();
+            let outs: Vec<&str> = pspec.outputs.iter().map(|t| t.name.as_str()).collect();
+            if names != ["tokens1", "tokens2", "hooks1", "hooks2"]
+                || !outs.contains(&"pts3d1")
+                || !outs.contains(&"pts3d2")
+                || pos("hooks1").is_none()
+                || pos("hooks2").is_none()
+            {
+                return Err(Error::field(
+                    bundle.manifest_path(),
+                    "graphs.pointmap",
+                    format!(
+                        "inputs {names:?} / outputs {outs:?}: expected inputs tokens1, tokens2, \
+                         hooks1, hooks2 (the last two from the decoder) and outputs pts3d1, pts3d2"
+                    ),
+                ));
+            }
+            let shapes: Vec<Vec<usize>> = pspec.inputs.iter().map(|t| t.shape.clone()).collect();
+            Some(load_plan(&pmpath, &shapes)?)
+        } else {
+            None
+        };
         let index = DecoderIndex {
             desc1,
             desc2: pos("desc2").expect("validated by Bundle::open"),
             vis1: pos("vis1"),
+            hooks1: pos("hooks1"),
+            hooks2: pos("hooks2"),
             planar: dspec.outputs[desc1].shape[1] == m.desc_dim
                 && dspec.outputs[desc1].shape[3] != m.desc_dim,
         };
@@ -129,6 +209,8 @@ impl Network {
             bundle: bundle.clone(),
             encoder,
             decoder,
+            pointmap,
+            paths: [epath, dpath, pmpath],
             index: Arc::new(index),
             width: m.input.width,
             height: m.input.height,
@@ -158,9 +240,30 @@ impl Network {
         self.index.planar
     }
 
+    /// Whether the pointmap graph is loaded (3D output available).
+    pub fn has_pointmap(&self) -> bool {
+        self.pointmap.is_some()
+    }
+
+    /// Fresh run states for one worker thread.
+    pub fn session(&self) -> Result<Session> {
+        let spawn = |plan: &Plan, path: &Path| {
+            plan.spawn()
+                .map_err(|e| tract_err(path, "cannot create run state", e))
+        };
+        Ok(Session {
+            encoder: spawn(&self.encoder, &self.paths[0])?,
+            decoder: spawn(&self.decoder, &self.paths[1])?,
+            pointmap: match &self.pointmap {
+                Some(p) => Some(spawn(p, &self.paths[2])?),
+                None => None,
+            },
+        })
+    }
+
     /// Resizes (Lanczos3, aspect ratio not kept, as PointSt3R's evaluation) and normalises a
-    /// frame, then runs the encoder.
-    pub fn encode(&self, frame: &RgbImage) -> Result<Tokens> {
+    /// frame into `[1, 3, H, W]`.
+    pub fn preprocess(&self, frame: &RgbImage) -> Tensor {
         let (w, h) = (self.width as usize, self.height as usize);
         let resized;
         let img = if frame.dimensions() == (self.width, self.height) {
@@ -175,38 +278,103 @@ impl Network {
             &resized
         };
         let mut input = vec![0f32; 3 * h * w];
+        let (planes, rest) = input.split_at_mut(2 * h * w);
+        let (r, g) = planes.split_at_mut(h * w);
+        let b = rest;
+        let k: [f32; 3] = std::array::from_fn(|c| 1.0 / (255.0 * self.std[c]));
+        let o: [f32; 3] = std::array::from_fn(|c| self.mean[c] / self.std[c]);
         for (i, p) in img.pixels().enumerate() {
-            for c in 0..3 {
-                input[c * h * w + i] = (f32::from(p.0[c]) / 255.0 - self.mean[c]) / self.std[c];
-            }
+            r[i] = f32::from(p.0[0]) * k[0] - o[0];
+            g[i] = f32::from(p.0[1]) * k[1] - o[1];
+            b[i] = f32::from(p.0[2]) * k[2] - o[2];
         }
-        let tensor = Tensor::from_shape(&[1, 3, h, w], &input).expect("shape matches");
-        let epath = self.bundle.graph_path("encoder").expect("validated");
-        let mut out = self
+        Tensor::from_shape(&[1, 3, h, w], &input).expect("shape matches")
+    }
+
+    /// Preprocesses a frame and runs the encoder (a one-off run state; see
+    /// [`Network::encode_in`]).
+    pub fn encode(&self, frame: &RgbImage) -> Result<Tokens> {
+        self.encode_in(&mut self.session()?, frame)
+    }
+
+    /// Preprocesses a frame and runs the encoder in `session`.
+    pub fn encode_in(&self, session: &mut Session, frame: &RgbImage) -> Result<Tokens> {
+        let tensor = self.preprocess(frame);
+        let mut out = session
             .encoder
             .run(tvec!(tensor.into()))
-            .map_err(|e| tract_err(&epath, "encoder failed", e))?;
+            .map_err(|e| tract_err(&self.paths[0], "encoder failed", e))?;
         Ok(Tokens(out.remove(0)))
     }
 
-    /// Runs the decoder and heads for (query frame, target frame).
+    /// Runs the decoder and heads for (query frame, target frame) (a one-off run state).
     pub fn decode(&self, query: &Tokens, target: &Tokens) -> Result<PairOutputs> {
-        let dpath = self.bundle.graph_path("decoder").expect("validated");
-        let values = self
+        self.decode_in(&mut self.session()?, query, target)
+    }
+
+    /// Runs the decoder and heads for (query frame, target frame) in `session`.
+    pub fn decode_in(
+        &self,
+        session: &mut Session,
+        query: &Tokens,
+        target: &Tokens,
+    ) -> Result<PairOutputs> {
+        let dpath = &self.paths[1];
+        let values = session
             .decoder
             .run(tvec!(query.0.clone(), target.0.clone()))
-            .map_err(|e| tract_err(&dpath, "decoder failed", e))?;
-        for (i, v) in values.iter().enumerate() {
-            if v.datum_type() != f32::datum_type() {
-                return Err(Error::format(
-                    &dpath,
-                    format!("output {i} is {:?}, expected f32", v.datum_type()),
-                ));
-            }
-        }
+            .map_err(|e| tract_err(dpath, "decoder failed", e))?;
+        check_f32(dpath, &values)?;
         Ok(PairOutputs {
             values,
             index: self.index.clone(),
         })
     }
+
+    /// Runs the pointmap graph (DPT heads) for a decoded pair in `session`. Needs the network
+    /// loaded with [`LoadOptions::pointmap`].
+    pub fn pointmap_in(
+        &self,
+        session: &mut Session,
+        query: &Tokens,
+        target: &Tokens,
+        pair: &PairOutputs,
+    ) -> Result<PointmapOutputs> {
+        let path = &self.paths[2];
+        let state = session.pointmap.as_mut().ok_or_else(|| {
+            Error::Invalid("3D output needs the network loaded with the pointmap graph".into())
+        })?;
+        let (h1, h2) = match (self.index.hooks1, self.index.hooks2) {
+            (Some(a), Some(b)) => (pair.values[a].clone(), pair.values[b].clone()),
+            _ => {
+                return Err(Error::format(
+                    path,
+                    "the decoder has no hooks1/hooks2 outputs",
+                ))
+            }
+        };
+        let values = state
+            .run(tvec!(query.0.clone(), target.0.clone(), h1, h2))
+            .map_err(|e| tract_err(path, "pointmap failed", e))?;
+        check_f32(path, &values)?;
+        let names = &self.bundle.manifest().graphs["pointmap"].outputs;
+        let pos = |n: &str| names.iter().position(|t| t.name == n).expect("validated");
+        Ok(PointmapOutputs {
+            values,
+            pts3d1: pos("pts3d1"),
+            pts3d2: pos("pts3d2"),
+        })
+    }
+}
+
+fn check_f32(path: &Path, values: &TVec<TValue>) -> Result<()> {
+    for (i, v) in values.iter().enumerate() {
+        if v.datum_type() != f32::datum_type() {
+            return Err(Error::format(
+                path,
+                format!("output {i} is {:?}, expected f32", v.datum_type()),
+            ));
+        }
+    }
+    Ok(())
 }

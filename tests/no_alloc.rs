@@ -1,0 +1,111 @@
+//! The per-target-frame hot path (matching, bookkeeping, writing into the preallocated tracks)
+//! makes no heap allocation after warm-up: proven with a counting global allocator. tract's
+//! own allocations per decoder run are counted and printed (not asserted: they are tract's).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::path::Path;
+use std::sync::Arc;
+
+use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static COUNT: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards every call to the system allocator unchanged; only bumps a thread-local
+// counter (const-initialised, so touching it never allocates).
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            COUNT.with(|c| c.set(c.get() + 1));
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            COUNT.with(|c| c.set(c.get() + 1));
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Heap allocations `f` makes on this thread.
+fn allocations<R>(f: impl FnOnce() -> R) -> (usize, R) {
+    COUNT.with(|c| c.set(0));
+    COUNTING.with(|c| c.set(true));
+    let r = f();
+    COUNTING.with(|c| c.set(false));
+    (COUNT.with(Cell::get), r)
+}
+
+#[test]
+fn matching_a_target_frame_allocates_nothing() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/golden/tiny");
+    let bundle = Bundle::open(&dir).unwrap();
+    let net = Arc::new(Network::load(&bundle).unwrap());
+    let (w, h) = (64u32, 48u32);
+    let frames: Vec<image::RgbImage> = (0..4u8)
+        .map(|t| {
+            image::RgbImage::from_fn(w, h, |x, y| {
+                image::Rgb([
+                    (x * 4) as u8 ^ t,
+                    (y * 5) as u8,
+                    ((x + y) as u8).wrapping_mul(t),
+                ])
+            })
+        })
+        .collect();
+    // Several queries in frame 0 and one in frame 2 (tracked back to frames 0 and 1).
+    let mut queries: Vec<Query> = (0..20)
+        .map(|i| Query {
+            t: 0,
+            x: (i * 3) as f32 + 0.25,
+            y: (i * 2) as f32 + 1.0,
+        })
+        .collect();
+    queries.push(Query {
+        t: 2,
+        x: 10.0,
+        y: 10.0,
+    });
+    let opts = TrackerOptions {
+        threads: 1,
+        frames_hint: frames.len(),
+        ..TrackerOptions::default()
+    };
+    let mut tracker = PointTracker::new(net.clone(), (w, h), &queries, opts).unwrap();
+    tracker.push_frames(&frames).unwrap(); // warm-up
+    let mut session = net.session().unwrap();
+    for (q, t) in [(0, 3), (0, 1), (2, 0), (2, 3)] {
+        let out = net
+            .decode_in(&mut session, tracker.tokens(q), tracker.tokens(t))
+            .unwrap();
+        let (n, r) = allocations(|| tracker.match_pair(q, t, &out, None));
+        r.unwrap();
+        assert_eq!(n, 0, "pair ({q}, {t}): matching made {n} heap allocations");
+    }
+    // The same points as the tracker's own run.
+    let again = tracker.frame(3)[0];
+    assert!(!again.is_pending());
+
+    // tract's share, for the record.
+    let (dec, _) = allocations(|| {
+        net.decode_in(&mut session, tracker.tokens(0), tracker.tokens(1))
+            .unwrap()
+    });
+    let (enc, _) = allocations(|| net.encode_in(&mut session, &frames[0]).unwrap());
+    eprintln!("tract allocations per run: decoder {dec}, encoder (with preprocessing) {enc}");
+}
