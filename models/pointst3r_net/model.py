@@ -328,6 +328,7 @@ class PointSt3RNet(nn.Module):
         if not any(p.is_meta for p in self.parameters()):
             self.apply(_init_weights)
             self._scale_output_convs()
+            self._symmetric_init()
 
     # RoPE tables are non-persistent buffers (not in the state dict), recomputed for the grid.
     def reset_rope(self, device=None):
@@ -341,6 +342,31 @@ class PointSt3RNet(nn.Module):
         cd, sd = rope_tables(gh, gw, self.cfg.dec_dim // self.cfg.dec_heads, self.cfg.rope_freq)
         for name, t in (("rope_cos_enc", ce), ("rope_sin_enc", se), ("rope_cos_dec", cd), ("rope_sin_dec", sd)):
             self.register_buffer(name, t.to(dev), persistent=False)
+
+    def _symmetric_init(self):
+        """Initialisation for training from scratch (weights from a checkpoint replace it).
+
+        * Sub-pixel-tied heads: the local-feature and visibility MLPs emit a value per channel
+          and sub-pixel (pixel shuffle); we start every sub-pixel of a channel from the same
+          fc2 row, so a token's 16x16 descriptors start equal and a point that moves a pixel or
+          two keeps its descriptor. With independent rows a 2-pixel shift gave unrelated
+          descriptors (cosine 0.03 between corresponding pixels of frames 2 apart) and InfoNCE
+          sat at its give-up value for 500+ steps; tied, it fell below it within 50.
+        * Symmetric views: DUSt3R builds `dec_blocks2` as a deepcopy of `dec_blocks`; we also
+          start `downstream_head2` as a copy of `downstream_head1`, so both views' descriptors
+          start in the same space.
+        """
+        r2 = self.cfg.patch * self.cfg.patch
+        with torch.no_grad():
+            for mlp in (self.downstream_head1.head_local_features, getattr(self.downstream_head1, "head_vis", None)):
+                if mlp is None:
+                    continue
+                w, b = mlp.fc2.weight, mlp.fc2.bias
+                c = w.shape[0] // r2
+                w.copy_(w.reshape(c, r2, -1)[:, :1].expand(c, r2, w.shape[1]).reshape(w.shape))
+                b.copy_(b.reshape(c, r2)[:, :1].expand(c, r2).reshape(-1))
+            self.dec_blocks2.load_state_dict(self.dec_blocks.state_dict())
+            self.downstream_head2.load_state_dict(self.downstream_head1.state_dict())
 
     def _scale_output_convs(self):
         # keep random-init outputs in a sane range (pts3d = expm1(|x|) explodes otherwise)

@@ -2,6 +2,7 @@
 
 pub mod bundle;
 pub mod net;
+pub mod resize;
 pub mod tracker;
 
 pub use bundle::Bundle;

@@ -261,20 +261,15 @@ impl Network {
         })
     }
 
-    /// Resizes (Lanczos3, aspect ratio not kept, as PointSt3R's evaluation) and normalises a
-    /// frame into `[1, 3, H, W]`.
+    /// Resizes (Pillow's LANCZOS, byte-exact, aspect ratio not kept, as PointSt3R's
+    /// evaluation) and normalises a frame into `[1, 3, H, W]`.
     pub fn preprocess(&self, frame: &RgbImage) -> Tensor {
         let (w, h) = (self.width as usize, self.height as usize);
         let resized;
         let img = if frame.dimensions() == (self.width, self.height) {
             frame
         } else {
-            resized = image::imageops::resize(
-                frame,
-                self.width,
-                self.height,
-                image::imageops::FilterType::Lanczos3,
-            );
+            resized = super::resize::resize_lanczos_pil(frame, self.width, self.height);
             &resized
         };
         let mut input = vec![0f32; 3 * h * w];

@@ -134,7 +134,6 @@ struct Group {
 /// The per-pair hot path: sampling, matching, bookkeeping. Every buffer is sized up front.
 struct PairMatcher {
     matcher: Matcher,
-    planar1: Vec<f32>,
     planar2: Vec<f32>,
     channels: usize,
     width: usize,
@@ -145,13 +144,58 @@ struct PairMatcher {
     scale: (f64, f64),
 }
 
+/// `[H*W, C]` -> `[C, H*W]`, in blocks of 64 pixels (a block's reads stay in L1 and each
+/// channel's writes are contiguous runs).
 fn to_planar(hwc: &[f32], c: usize, out: &mut [f32]) {
+    const B: usize = 64;
     let hw = hwc.len() / c;
-    for (p, px) in hwc.chunks_exact(c).enumerate() {
-        for (ch, v) in px.iter().enumerate() {
-            out[ch * hw + p] = *v;
+    for p0 in (0..hw).step_by(B) {
+        let n = B.min(hw - p0);
+        let block = &hwc[p0 * c..(p0 + n) * c];
+        for ch in 0..c {
+            let dst = &mut out[ch * hw + p0..ch * hw + p0 + n];
+            for (p, d) in dst.iter_mut().enumerate() {
+                *d = block[p * c + ch];
+            }
         }
     }
+}
+
+/// Bilinear sample of an `[H, W, C]` map at (x, y), with exactly [`DescMap::sample`]'s
+/// arithmetic (so both layouts give the same bits).
+fn sample_hwc(
+    data: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    x: f32,
+    y: f32,
+    out: &mut [f32],
+) -> Result<()> {
+    if !(x.is_finite() && y.is_finite()) {
+        return Err(Error::Invalid(format!(
+            "query point ({x}, {y}) is not finite"
+        )));
+    }
+    if data.len() != h * w * c || out.len() != c {
+        return Err(Error::Invalid(format!(
+            "descriptor map of {} values is not [{h}, {w}, {c}]",
+            data.len()
+        )));
+    }
+    let xc = x.clamp(0.0, (w - 1) as f32);
+    let yc = y.clamp(0.0, (h - 1) as f32);
+    let (x0, y0) = (xc.floor() as usize, yc.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (xc - x0 as f32, yc - y0 as f32);
+    let px = |yy: usize, xx: usize| &data[(yy * w + xx) * c..(yy * w + xx + 1) * c];
+    let (p00, p01, p10, p11) = (px(y0, x0), px(y0, x1), px(y1, x0), px(y1, x1));
+    for (ch, o) in out.iter_mut().enumerate() {
+        let top = p00[ch] * (1.0 - fx) + p01[ch] * fx;
+        let bottom = p10[ch] * (1.0 - fx) + p11[ch] * fx;
+        *o = top * (1.0 - fy) + bottom * fy;
+    }
+    Ok(())
 }
 
 /// Vertex offset of the parabola through (-1, a), (0, b), (1, c), in [-0.5, 0.5]; 0 when
@@ -192,19 +236,24 @@ impl PairMatcher {
         query_row: &mut [TrackPoint],
     ) -> Result<()> {
         let (c, w, h) = (self.channels, self.width, self.height);
-        let (d1, d2): (&[f32], &[f32]) = if self.planar {
-            (out.desc1(), out.desc2())
-        } else {
-            to_planar(out.desc1(), c, &mut self.planar1);
-            to_planar(out.desc2(), c, &mut self.planar2);
-            (&self.planar1, &self.planar2)
-        };
-        let map1 = DescMap::new(d1, c, h, w)?;
-        let map2 = DescMap::new(d2, c, h, w)?;
         let n = group.rows.len();
-        for (k, &(x, y)) in group.net_xy.iter().enumerate() {
-            map1.sample(x, y, self.matcher.query_mut(k))?;
-        }
+        // Query descriptors are sampled straight from view 1's map in either layout; only view
+        // 2's map, which the matcher streams, is made planar.
+        let d2: &[f32] = if self.planar {
+            let map1 = DescMap::new(out.desc1(), c, h, w)?;
+            for (k, &(x, y)) in group.net_xy.iter().enumerate() {
+                map1.sample(x, y, self.matcher.query_mut(k))?;
+            }
+            out.desc2()
+        } else {
+            let d1 = out.desc1();
+            for (k, &(x, y)) in group.net_xy.iter().enumerate() {
+                sample_hwc(d1, c, h, w, x, y, self.matcher.query_mut(k))?;
+            }
+            to_planar(out.desc2(), c, &mut self.planar2);
+            &self.planar2
+        };
+        let map2 = DescMap::new(d2, c, h, w)?;
         self.matcher.top_k(&map2, n)?;
         let vis = out.vis1();
         let (sx, sy) = self.scale;
@@ -331,7 +380,6 @@ impl PointTracker {
         let planar_len = if net.planar() { 0 } else { wi * hi * c };
         let pm = PairMatcher {
             matcher: Matcher::new(max_group.max(1), c, 1)?,
-            planar1: vec![0.0; planar_len],
             planar2: vec![0.0; planar_len],
             channels: c,
             width: wi,
@@ -745,7 +793,31 @@ impl Tracker for ModelTracker {
 
 #[cfg(test)]
 mod tests {
-    use super::parabola_offset;
+    use super::{parabola_offset, sample_hwc, to_planar};
+    use crate::matcher::DescMap;
+
+    #[test]
+    fn both_layouts_sample_the_same_bits() {
+        let (c, h, w) = (5, 7, 9);
+        let hwc: Vec<f32> = (0..c * h * w)
+            .map(|i| ((i * 37 % 101) as f32).sin())
+            .collect();
+        let mut planar = vec![0.0; hwc.len()];
+        to_planar(&hwc, c, &mut planar);
+        for p in 0..h * w {
+            for ch in 0..c {
+                assert_eq!(planar[ch * h * w + p], hwc[p * c + ch]);
+            }
+        }
+        let map = DescMap::new(&planar, c, h, w).unwrap();
+        let (mut a, mut b) = (vec![0.0; c], vec![0.0; c]);
+        for (x, y) in [(0.0, 0.0), (3.3, 2.7), (8.0, 6.0), (-2.0, 9.5), (8.9, 0.1)] {
+            map.sample(x, y, &mut a).unwrap();
+            sample_hwc(&hwc, c, h, w, x, y, &mut b).unwrap();
+            assert_eq!(a, b, "({x}, {y})");
+        }
+        assert!(sample_hwc(&hwc, c, h, w, f32::NAN, 1.0, &mut b).is_err());
+    }
 
     #[test]
     fn parabola_vertex() {
