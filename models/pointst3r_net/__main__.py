@@ -1,4 +1,4 @@
-"""python -m pointst3r_net {export,train,evaluate,golden,flops} ..."""
+"""python -m pointst3r_net {export,train,evaluate,track,golden,flops} ..."""
 import sys
 
 
@@ -9,6 +9,7 @@ def main():
         "golden": "pointst3r_net.golden",
         "flops": "pointst3r_net.flops",
         "evaluate": "pointst3r_net.evaluate",
+        "track": "pointst3r_net.track_dataset",
     }
     if len(sys.argv) < 2 or sys.argv[1] not in cmds:
         print("usage: python -m pointst3r_net {" + ",".join(cmds) + "} [args]  (-h after a command for help)")

@@ -151,12 +151,83 @@ compare tracks only where the margin is above ~1e-4.
 """
 
 
+MODEL_README = """
+## {name}_clip.npz  (the committed model on the bundled clip, `--model-checkpoint`)
+Written by `python -m pointst3r_net golden --model-checkpoint CKPT --clip ../assets/clip
+--name {name}`. frames u8 [6,H,W,3]: the clip's first 6 JPEGs decoded by Pillow and resized with
+Pillow's LANCZOS to the model's input size; pair (frame 0 as view 1, frame 5 as view 2):
+pixels i64 [4096] flat indices, desc1_at, desc2_at f32 [4096,24] the descriptors there, vis1
+f32 [H,W] logits; queries f32 [Q,3] (t, x, y) model pixels; tracks f32 [Q,6,2], visible b1
+[Q,6], sim_margin f32 [Q,6] from the reference tracker (2D).
+"""
+
+
+def write_model_golden(checkpoint: str, clip: str, out: str, name: str, config: str = "small") -> dict:
+    from PIL import Image
+
+    from .checkpoint import load_checkpoint
+
+    out = Path(out)
+    cfg = get_config(config)
+    net = build_model(cfg)
+    load_checkpoint(net, checkpoint)
+    net.eval()
+    files = sorted(Path(clip).glob("*.jpg"))[:6]
+    if len(files) < 6:
+        raise SystemExit(f"error: {clip}: needs at least 6 .jpg frames")
+    frames = np.stack([np.asarray(Image.open(f).convert("RGB").resize((cfg.width, cfg.height), Image.LANCZOS))
+                       for f in files])
+    x = _normalise(frames)
+    with torch.no_grad():
+        t0 = net.encode(torch.from_numpy(x[0:1]))
+        t5 = net.encode(torch.from_numpy(x[5:6]))
+        r = net.forward_tokens(t0, t5, pointmap=False)
+    rng = np.random.default_rng(SEED)
+    hw = cfg.width * cfg.height
+    pix = np.sort(rng.choice(hw, 4096, replace=False))
+    d1 = r["desc1"][0].reshape(hw, -1).numpy()[pix]
+    d2 = r["desc2"][0].reshape(hw, -1).numpy()[pix]
+    rows = [ln.split(",") for ln in (Path(clip) / "queries.csv").read_text().splitlines()
+            if ln and not ln.startswith("#") and not ln.startswith("t,")]
+    sx = cfg.width / Image.open(files[0]).size[0]
+    sy = cfg.height / Image.open(files[0]).size[1]
+    q = [[float(t), float(a) * sx - 0.5, float(b) * sy - 0.5] for t, a, b in rows]
+    q += [[3.0, 100.25, 50.5], [5.0, 200.0, 150.75]]
+    queries = np.array(q, np.float32)
+    res = track_video(net, x, queries, with_3d=False)
+    T = len(files)
+    margins = np.full((len(queries), T), np.inf, np.float32)
+    with torch.no_grad():
+        toks = [net.encode(torch.from_numpy(x[i : i + 1])) for i in range(T)]
+        for qi, (qt, qx, qy) in enumerate(queries):
+            for t in range(T):
+                if t != int(qt):
+                    rr = net.forward_tokens(toks[int(qt)], toks[t], pointmap=False)
+                    tp = track_pair(rr["desc1"][0].numpy(), rr["desc2"][0].numpy(), np.array([[qx, qy]], np.float32))
+                    margins[qi, t] = tp["sim"][0] - tp["sim_second"][0]
+    np.savez_compressed(out / f"{name}_clip.npz", frames=frames, pixels=pix.astype(np.int64), desc1_at=d1,
+                        desc2_at=d2, vis1=r["vis1"][0].numpy(), queries=queries, tracks=res["tracks"],
+                        visible=res["visible"], sim_margin=margins)
+    readme = out / "README.md"
+    text = readme.read_text() if readme.exists() else README
+    section = MODEL_README.format(name=name)
+    if section.strip() not in text:
+        readme.write_text(text.rstrip() + "\n" + section)
+    return {"file": str(out / f"{name}_clip.npz")}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m pointst3r_net golden")
     ap.add_argument("--out", default="golden")
+    ap.add_argument("--model-checkpoint", help="also (only) write <name>_clip.npz for this trained checkpoint")
+    ap.add_argument("--clip", default="../assets/clip")
+    ap.add_argument("--name", default="small")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    print(write_golden(a.out))
+    if a.model_checkpoint:
+        print(write_model_golden(a.model_checkpoint, a.clip, a.out, a.name))
+    else:
+        print(write_golden(a.out))
 
 
 if __name__ == "__main__":
