@@ -58,7 +58,8 @@ struct TrackArgs {
     /// Tracks output: .csv, .json or .npz (layouts in the README).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Overlay picture: an animated .gif, or a folder to fill with one PNG per frame.
+    /// Overlay picture: an animated .gif, a .png strip of 6 frames, or a folder (no extension)
+    /// to fill with one PNG per frame.
     #[arg(long)]
     viz: Option<PathBuf>,
     /// Also output each point's 3D position in the query frame's camera (runs the pointmap graph).
@@ -586,9 +587,21 @@ fn cmd_track(a: TrackArgs) -> Result<()> {
             );
         }
     }
-    let viz_dir = a.viz.as_ref().is_some_and(|v| {
-        v.is_dir() || v.extension().is_none_or(|e| !e.eq_ignore_ascii_case("gif"))
-    });
+    let viz_ext = a
+        .viz
+        .as_ref()
+        .and_then(|v| v.extension())
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    let viz_dir = a
+        .viz
+        .as_ref()
+        .is_some_and(|v| v.is_dir() || viz_ext.is_none());
+    if let Some(e) = viz_ext.as_deref().filter(|_| !viz_dir) {
+        if e != "gif" && e != "png" {
+            bail!("--viz: give an animated .gif, a .png strip, or a folder (no extension)");
+        }
+    }
     if let Some(v) = &a.viz {
         if viz_dir {
             if v.is_dir() && std::fs::read_dir(v)?.next().is_some() && !a.force {
@@ -672,6 +685,10 @@ fn cmd_track(a: TrackArgs) -> Result<()> {
                 img.save(&p)
                     .with_context(|| format!("writing {}", p.display()))?;
             }
+        } else if viz_ext.as_deref() == Some("png") {
+            let img = viz::strip(&images, 6, 3).context("no frames to draw")?;
+            img.save(v)
+                .with_context(|| format!("writing {}", v.display()))?;
         } else {
             viz::write_gif(v, &images, a.fps)?;
         }

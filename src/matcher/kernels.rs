@@ -40,7 +40,9 @@ pub(super) fn block(
         Isa::Avx2Fma => by_nb!(avx2_all),
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => by_nb!(avx512_all),
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon => by_nb!(neon_all),
+        #[allow(unreachable_patterns)]
         _ => by_nb!(scalar_all),
     }
 }
@@ -180,6 +182,60 @@ unsafe fn avx512<const NB: usize>(
             let thr = _mm512_set1_ps(top[k - 1].score);
             if _mm512_cmp_ps_mask::<_CMP_GT_OQ>(s, thr) != 0 {
                 _mm512_storeu_ps(lanes.as_mut_ptr(), s);
+                for (l, &v) in lanes.iter().enumerate() {
+                    insert(top, (p + l) as u32, v);
+                }
+            }
+        }
+        p += L;
+    }
+    finite & scalar_range::<NB>(map, q, k, results, body, hw)
+}
+
+#[cfg(target_arch = "aarch64")]
+fn neon_all<const NB: usize>(map: &DescMap, q: &[f32], k: usize, results: &mut [Match]) -> bool {
+    debug_assert!(std::arch::is_aarch64_feature_detected!("neon"));
+    // SAFETY: `Matcher::with_isa` only accepts `Isa::Neon` when the CPU reports NEON.
+    unsafe { neon::<NB>(map, q, k, results) }
+}
+
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon")]
+unsafe fn neon<const NB: usize>(map: &DescMap, q: &[f32], k: usize, results: &mut [Match]) -> bool {
+    use std::arch::aarch64::*;
+    const L: usize = 4;
+    let (c, hw, data) = (map.channels(), map.pixels(), map.data());
+    let body = hw - hw % L;
+    let mut finite = true;
+    let zero = vdupq_n_f32(0.0);
+    let one = vdupq_n_f32(1.0);
+    let max = vdupq_n_f32(f32::MAX);
+    let mut lanes = [0.0f32; L];
+    let mut p = 0;
+    while p < body {
+        let mut acc = [zero; NB];
+        let mut nrm = zero;
+        for ch in 0..c {
+            // SAFETY: ch < c and p + L <= hw, so the 4 floats at ch * hw + p lie inside
+            // `data`, whose length DescMap::new checked to be c * hw.
+            let t = vld1q_f32(data.as_ptr().add(ch * hw + p));
+            // vfmaq_f32(a, b, c) = a + b * c, fused: the scalar mul_add.
+            nrm = vfmaq_f32(nrm, t, t);
+            for (b, a) in acc.iter_mut().enumerate() {
+                // SAFETY: b < NB = nb and ch < c, inside `q` of length nb * c.
+                let qv = vdupq_n_f32(*q.get_unchecked(b * c + ch));
+                *a = vfmaq_f32(*a, qv, t);
+            }
+        }
+        finite &= vminvq_u32(vcleq_f32(nrm, max)) == u32::MAX;
+        let pos = vcgtq_f32(nrm, zero);
+        let inv = vbslq_f32(pos, vdivq_f32(one, vsqrtq_f32(nrm)), zero);
+        for (b, a) in acc.iter().enumerate() {
+            let s = vmulq_f32(*a, inv);
+            let top = &mut results[b * k..(b + 1) * k];
+            let thr = vdupq_n_f32(top[k - 1].score);
+            if vmaxvq_u32(vcgtq_f32(s, thr)) != 0 {
+                vst1q_f32(lanes.as_mut_ptr(), s);
                 for (l, &v) in lanes.iter().enumerate() {
                     insert(top, (p + l) as u32, v);
                 }

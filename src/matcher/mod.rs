@@ -29,6 +29,8 @@ pub enum Isa {
     Scalar,
     Avx2Fma,
     Avx512,
+    /// aarch64 Advanced SIMD.
+    Neon,
 }
 
 impl Isa {
@@ -58,6 +60,12 @@ impl Isa {
                 v.push(Isa::Avx512);
             }
         }
+        #[cfg(target_arch = "aarch64")]
+        {
+            if std::arch::is_aarch64_feature_detected!("neon") {
+                v.push(Isa::Neon);
+            }
+        }
         v
     }
 
@@ -67,6 +75,7 @@ impl Isa {
             Isa::Scalar => "scalar",
             Isa::Avx2Fma => "avx2+fma",
             Isa::Avx512 => "avx512f",
+            Isa::Neon => "neon",
         }
     }
 }
