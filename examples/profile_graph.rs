@@ -5,6 +5,8 @@
 //! ```sh
 //! cargo build --release --example profile_graph
 //! target/release/examples/profile_graph --model out/small_random --graph decoder --runs 20
+//! target/release/examples/profile_graph --model out/small_random --graph encoder --time-only
+//! target/release/examples/profile_graph --onnx some.onnx --input-shape 1,192,288 --runs 50
 //! ```
 //!
 //! Inputs are realistic: the encoder gets two noise images, the decoder the encoder's tokens
@@ -14,7 +16,12 @@
 //! every node. Printed: the median/min plain run time (`state.run`, no per-node hook), the
 //! median profiled total, the share per op kind (`node.op().name()`) and the costliest nodes
 //! (median per run), with the op's `info()` and output shapes. `--dump` lists the optimised
-//! graph (every node with its op, inputs and output facts).
+//! graph (every node with its op, inputs and output facts); `--time-only` skips the profile
+//! and prints the plain runs' median and minimum as one JSON line. Times are this thread's CPU
+//! time by default (`--clock cpu`, Linux): on a machine shared with other jobs it counts only
+//! the time the graph actually ran; `--clock wall` for elapsed time. `--onnx` profiles a bare
+//! ONNX file on noise inputs instead of a bundle graph. Like the runtime, this sets tract's
+//! `TRACT_KEPT_PACK_BYTES` to 0 unless the environment sets it.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -31,8 +38,14 @@ use tract_onnx::tract_core::plan::{eval, EvalContext};
 #[command(about = "Per-node tract profile of one bundle graph")]
 struct Args {
     /// Model bundle folder.
+    #[arg(long, required_unless_present = "onnx")]
+    model: Option<PathBuf>,
+    /// A bare ONNX file instead of a bundle graph (noise inputs shaped by `--input-shape`).
     #[arg(long)]
-    model: PathBuf,
+    onnx: Option<PathBuf>,
+    /// Input shapes for `--onnx`, e.g. `1,192,256` (once per input).
+    #[arg(long = "input-shape")]
+    input_shape: Vec<String>,
     /// Graph: encoder, decoder or pointmap.
     #[arg(long, default_value = "decoder")]
     graph: String,
@@ -48,19 +61,80 @@ struct Args {
     /// Print the optimised graph's nodes.
     #[arg(long)]
     dump: bool,
+    /// Only time plain runs (no per-node profile); prints one JSON line.
+    #[arg(long)]
+    time_only: bool,
+    /// Clock: `cpu` (this thread's CPU time, which a busy machine's other jobs disturb far
+    /// less) or `wall`.
+    #[arg(long, default_value = "cpu")]
+    clock: String,
+}
+
+/// A point in time on the chosen clock.
+#[derive(Clone, Copy)]
+enum Stamp {
+    Wall(Instant),
+    Cpu(Duration),
+}
+
+#[cfg(target_os = "linux")]
+fn thread_cpu_time() -> Duration {
+    #[repr(C)]
+    struct Timespec {
+        tv_sec: i64,
+        tv_nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clk: i32, tp: *mut Timespec) -> i32;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+    let mut t = Timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec into `t`, which outlives the call.
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID)");
+    Duration::new(t.tv_sec as u64, t.tv_nsec as u32)
+}
+
+#[cfg(not(target_os = "linux"))]
+fn thread_cpu_time() -> Duration {
+    unimplemented!("--clock cpu needs Linux; use --clock wall")
+}
+
+impl Stamp {
+    fn now(cpu: bool) -> Stamp {
+        if cpu {
+            Stamp::Cpu(thread_cpu_time())
+        } else {
+            Stamp::Wall(Instant::now())
+        }
+    }
+
+    /// Milliseconds since `self`.
+    fn ms(self) -> f64 {
+        match self {
+            Stamp::Wall(t) => ms(t.elapsed()),
+            Stamp::Cpu(t) => ms(thread_cpu_time().saturating_sub(t)),
+        }
+    }
 }
 
 type Plan = Arc<TypedSimplePlan>;
 
-/// As `src/runtime/net.rs` `load_plan`.
+/// As `src/runtime/net.rs` `load_plan`, its process-wide tract setting included
+/// (`TRACT_KEPT_PACK_BYTES=0` unless the environment sets it: run with
+/// `TRACT_KEPT_PACK_BYTES=67108864` for tract's default).
 fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
+    let _ = tract_onnx::tract_core::knobs::set_config_global("TRACT_KEPT_PACK_BYTES", "0");
     let mut model = tract_onnx::onnx()
         .model_for_path(path)
         .with_context(|| format!("loading {}", path.display()))?;
     for (i, shape) in inputs.iter().enumerate() {
         model = model.with_input_fact(i, f32::fact(shape.clone()).into())?;
     }
-    Ok(model.into_optimized()?.into_runnable()?)
+    model.into_optimized()?.into_runnable()
 }
 
 fn noise(shape: &[usize], seed: u32) -> TValue {
@@ -91,8 +165,7 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-fn shapes(model: &TypedModel, node: &TypedNode) -> String {
-    let _ = model;
+fn out_shapes(node: &TypedNode) -> String {
     node.outputs
         .iter()
         .map(|o| format!("{:?}", o.fact.shape.as_concrete().unwrap_or(&[])))
@@ -100,12 +173,12 @@ fn shapes(model: &TypedModel, node: &TypedNode) -> String {
         .join(",")
 }
 
-fn main() -> Result<()> {
-    let a = Args::parse();
-    if a.runs == 0 {
-        bail!("--runs must be at least 1");
-    }
-    let bundle = Bundle::open_with(&a.model, false)?;
+type Inputs = (PathBuf, Vec<Vec<usize>>, TVec<TValue>);
+
+/// The graph's path, input shapes and realistic inputs: noise images -> encoder -> decoder ->
+/// pointmap.
+fn bundle_inputs(dir: &Path, graph: &str) -> Result<Inputs> {
+    let bundle = Bundle::open_with(dir, false)?;
     let m = bundle.manifest();
     let spec = |name: &str| {
         m.graphs
@@ -116,24 +189,26 @@ fn main() -> Result<()> {
         Ok(spec(name)?.inputs.iter().map(|t| t.shape.clone()).collect())
     };
     let path_of = |name: &str| -> Result<PathBuf> { Ok(bundle.dir().join(&spec(name)?.file)) };
-
-    // Realistic inputs: noise images -> encoder -> decoder -> pointmap.
-    let t0 = Instant::now();
     let enc_in = shapes_of("encoder")?;
-    let inputs: TVec<TValue> = if a.graph == "encoder" {
+    let inputs: TVec<TValue> = if graph == "encoder" {
         tvec!(noise(&enc_in[0], 1))
     } else {
         let enc = load_plan(&path_of("encoder")?, &enc_in)?;
         let mut st = enc.spawn()?;
         let t1 = st.run(tvec!(noise(&enc_in[0], 1)))?.remove(0);
         let t2 = st.run(tvec!(noise(&enc_in[0], 2)))?.remove(0);
-        if a.graph == "decoder" {
+        if graph == "decoder" {
             tvec!(t1, t2)
         } else {
             let dec = load_plan(&path_of("decoder")?, &shapes_of("decoder")?)?;
             let outs = dec.spawn()?.run(tvec!(t1.clone(), t2.clone()))?;
             let names = &spec("decoder")?.outputs;
-            let pos = |n: &str| names.iter().position(|t| t.name == n).context(n.to_string());
+            let pos = |n: &str| {
+                names
+                    .iter()
+                    .position(|t| t.name == n)
+                    .context(n.to_string())
+            };
             tvec!(
                 t1,
                 t2,
@@ -142,9 +217,34 @@ fn main() -> Result<()> {
             )
         }
     };
-    let path = path_of(&a.graph)?;
+    Ok((path_of(graph)?, shapes_of(graph)?, inputs))
+}
+
+fn main() -> Result<()> {
+    let a = Args::parse();
+    if a.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    let t0 = Instant::now();
+    let (path, shapes, inputs) = match &a.onnx {
+        Some(p) => {
+            let shapes: Vec<Vec<usize>> = a
+                .input_shape
+                .iter()
+                .map(|s| s.split(',').map(|d| d.trim().parse()).collect())
+                .collect::<std::result::Result<_, _>>()
+                .context("--input-shape: comma-separated dimensions")?;
+            let inputs = shapes
+                .iter()
+                .enumerate()
+                .map(|(i, s)| noise(s, i as u32 + 1))
+                .collect();
+            (p.clone(), shapes, inputs)
+        }
+        None => bundle_inputs(a.model.as_deref().expect("clap"), &a.graph)?,
+    };
     let t_load = Instant::now();
-    let plan = load_plan(&path, &shapes_of(&a.graph)?)?;
+    let plan = load_plan(&path, &shapes)?;
     eprintln!(
         "{}: loaded + optimised in {:.0} ms (inputs prepared in {:.0} ms)",
         path.display(),
@@ -162,15 +262,38 @@ fn main() -> Result<()> {
                 n.op().name(),
                 n.name,
                 ins.join(","),
-                shapes(model, n),
+                out_shapes(n),
                 n.op().info()?.join("; ")
             );
         }
     }
 
+    let cpu = match a.clock.as_str() {
+        "cpu" => true,
+        "wall" => false,
+        c => bail!("--clock {c}: expected cpu or wall"),
+    };
     let mut state = plan.spawn()?;
     for _ in 0..a.warmup {
         state.run(inputs.clone())?;
+    }
+    if a.time_only {
+        let mut t: Vec<f64> = (0..a.runs)
+            .map(|_| {
+                let t = Stamp::now(cpu);
+                state.run(inputs.clone()).map(|_| t.ms())
+            })
+            .collect::<TractResult<_>>()?;
+        let min = t.iter().cloned().fold(f64::INFINITY, f64::min);
+        println!(
+            "{{\"graph\": \"{}\", \"clock\": \"{}\", \"median_ms\": {:.3}, \"min_ms\": {:.3}, \"runs\": {}}}",
+            a.graph,
+            a.clock,
+            median(&mut t),
+            min,
+            a.runs
+        );
+        return Ok(());
     }
     // Plain runs (no per-node hook), interleaved with the profiled ones below so that both see
     // the same machine load.
@@ -179,22 +302,22 @@ fn main() -> Result<()> {
     let nodes = model.nodes().len();
     let mut per_node: Vec<Vec<f64>> = vec![Vec::with_capacity(a.runs); nodes];
     for _ in 0..a.runs {
-        let t = Instant::now();
+        let t = Stamp::now(cpu);
         state.run(inputs.clone())?;
-        plain.push(ms(t.elapsed()));
+        plain.push(t.ms());
 
         let mut times = vec![0f64; nodes];
-        let t = Instant::now();
+        let t = Stamp::now(cpu);
         state.run_plan_with_eval(
             inputs.clone(),
             |ctx: &EvalContext, st: Option<&mut (dyn OpState + 'static)>, node: &TypedNode, ins| {
-                let t = Instant::now();
+                let t = Stamp::now(cpu);
                 let r = eval(ctx, st, node, ins);
-                times[node.id] += ms(t.elapsed());
+                times[node.id] += t.ms();
                 r
             },
         )?;
-        profiled.push(ms(t.elapsed()));
+        profiled.push(t.ms());
         for (acc, t) in per_node.iter_mut().zip(times) {
             acc.push(t);
         }
@@ -205,9 +328,10 @@ fn main() -> Result<()> {
     let node_med: Vec<f64> = per_node.iter_mut().map(|v| median(v)).collect();
     let sum: f64 = node_med.iter().sum();
     println!(
-        "{} ({} nodes in plan): plain run median {:.2} ms (min {:.2}), profiled run median {:.2} ms, sum of node medians {:.2} ms, {} runs",
+        "{} ({} nodes in plan, {} clock): plain run median {:.2} ms (min {:.2}), profiled run median {:.2} ms, sum of node medians {:.2} ms, {} runs",
         a.graph,
         plan.order_without_consts().len(),
+        a.clock,
         plain_med,
         min_plain,
         prof_med,
@@ -250,7 +374,7 @@ fn main() -> Result<()> {
             id,
             n.op().name(),
             n.name,
-            shapes(model, n),
+            out_shapes(n),
             n.op().info()?.join("; ")
         );
     }

@@ -11,7 +11,10 @@ use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let frames = PathBuf::from(args.next().unwrap_or_else(|| "assets/clip".into()));
-    let bundle = PathBuf::from(args.next().unwrap_or_else(|| "models/pointst3r-small".into()));
+    let bundle = PathBuf::from(
+        args.next()
+            .unwrap_or_else(|| "models/pointst3r-small".into()),
+    );
     let net = Network::load(&Bundle::open(&bundle)?)?;
     let source = pointst3r::frames::FrameSource::open(&frames)?;
     let (w, h) = source.size();

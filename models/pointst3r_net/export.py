@@ -41,6 +41,10 @@ class EncoderGraph(nn.Module):
 
 
 class DecoderGraph(nn.Module):
+    """While tracing for ONNX the heads run `Head.local_export` (the same values, expressed to
+    run faster under tract); run eagerly, as the parity references do, they run the training
+    code's `Head.local`, so parity compares the exported form against the original."""
+
     def __init__(self, net: PointSt3RNet):
         super().__init__()
         self.net = net
@@ -50,7 +54,8 @@ class DecoderGraph(nn.Module):
         d1, d2 = net.decode(tokens1, tokens2)
         outs = []
         for head, dl in ((net.downstream_head1, d1), (net.downstream_head2, d2)):
-            desc, desc_conf, vis = head.local(dl[0], dl[-1])
+            local = head.local_export if torch.onnx.is_in_onnx_export() else head.local
+            desc, desc_conf, vis = local(dl[0], dl[-1])
             outs += [desc, desc_conf] + ([vis] if vis is not None else [])
         hk = net.cfg.hooks[1:]
         outs.append(torch.stack([d1[i] for i in hk], dim=1))

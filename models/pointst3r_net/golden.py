@@ -75,7 +75,7 @@ def write_golden(out_dir) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cfg = get_config("tiny")
     torch.manual_seed(SEED)
-    net = build_model(cfg).eval()
+    net = build_model(cfg, init="random").eval()
     export_bundle(net, out / "tiny", name="pointst3r-tiny-golden-fp32",
                   source={"checkpoint": None, "note": f"random initialisation, torch.manual_seed({SEED}), golden files only"})
 

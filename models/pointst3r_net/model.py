@@ -10,7 +10,9 @@ attention is explicit matmul + softmax, pixel shuffle is reshape + transpose.
 from __future__ import annotations
 
 import math
+import warnings
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -161,7 +163,38 @@ class PatchEmbed(nn.Module):
 
 # ----------------------------------------------------------------------------- DPT
 def upsample2(x):
+    if torch.onnx.is_in_onnx_export():
+        return _upsample2_export(x)
     return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True)
+
+
+def _upsample2_matrix(n: int) -> torch.Tensor:
+    """[2n, n]: row i holds the two weights `upsample2` gives output i along an axis of size n
+    (bilinear, align_corners), computed in float32 as PyTorch's CPU kernel computes them."""
+    m = 2 * n
+    scale = np.float32(n - 1) / np.float32(m - 1)
+    a = np.zeros((m, n), np.float32)
+    for i in range(m):
+        src = scale * np.float32(i)
+        i0 = min(int(src), n - 1)
+        lam = np.float32(min(max(src - np.float32(i0), np.float32(0)), np.float32(1)))
+        a[i, i0] += np.float32(1) - lam
+        a[i, i0 + (1 if i0 < n - 1 else 0)] += lam
+    return torch.from_numpy(a)
+
+
+def _upsample2_export(x):
+    """`upsample2` for the exported graphs, separably: rows by a Resize of the height alone,
+    then columns by a product with the constant [W, 2W] interpolation matrix. Bilinear
+    interpolation is separable, so this is the same interpolation (to float rounding). tract
+    resamples the innermost axis of a Resize element by element, about 4x slower than this
+    (22 ms against 4.8 ms for the DPT head's 96x128 -> 192x256, 32 channels)."""
+    w = x.shape[-1]
+    y = F.interpolate(x, scale_factor=(2.0, 1.0), mode="bilinear", align_corners=True)
+    with warnings.catch_warnings():  # the width is fixed for the graph: a constant is right
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        awt = _upsample2_matrix(int(w)).t().contiguous().to(x.dtype)
+    return torch.matmul(y, awt)
 
 
 class Interpolate2(nn.Module):
@@ -290,6 +323,49 @@ class Head(nn.Module):
             vis = pixel_shuffle(self.head_vis(cat), cfg.patch, gh, gw)[:, 0]
         return desc, desc_conf, vis
 
+    def local_export(self, enc, dec_last):
+        """`local` as the exported decoder graph computes it: the same values, fewer passes
+        over the 192x256x25 head output (measured under tract, see examples/profile_graph.rs).
+
+        `local` runs fc2 to [B, N, 25*r*r] (row c*r*r + i*r + j), pixel-shuffles all 25
+        channels, moves them last, slices the 24 descriptor channels and normalises them: five
+        passes over ~5 MB per view. Here fc2 is split by rows, each output element keeping its
+        dot product: the r*r confidence rows are one product; the descriptor rows are r
+        products, one per sub-pixel row i with its rows ordered (j, c), so that concatenating
+        the r results along a new axis after the token row is the pixel shuffle and leaves the
+        24 channels of a pixel contiguous, where they are normalised in one fused pass. The
+        weight slicing and reordering act on parameters only: the ONNX exporter folds them
+        into initializers.
+
+        -> desc [B,H,W,24] (unit), desc_conf [B,H,W], vis [B,H,W] or None.
+        """
+        cfg = self.cfg
+        gh, gw = cfg.grid
+        r, dd = cfg.patch, cfg.local_feat_dim
+        r2 = r * r
+        cat = torch.cat([enc, dec_last], dim=-1)
+        mlp = self.head_local_features
+        hid = mlp.act(mlp.fc1(cat))
+        B = hid.shape[0]
+        w, b = mlp.fc2.weight, mlp.fc2.bias
+        wd = w[: dd * r2].reshape(dd, r, r, -1).permute(1, 2, 0, 3).reshape(r, r * dd, -1)  # i, (j, c), k
+        bd = b[: dd * r2].reshape(dd, r, r).permute(1, 2, 0).reshape(r, r * dd)
+        rows = [F.linear(hid, wd[i], bd[i]).reshape(B, gh, 1, gw * r, dd) for i in range(r)]
+        d = torch.cat(rows, dim=2)  # B, token row, i, (token column, j), c
+        # d / |d| in the form tract fuses into one pass (its RMS norm): d / sqrt(mean(d^2) + tiny)
+        # / sqrt(24). `tiny` (the smallest normal float) is only there for tract's pattern, which
+        # wants an epsilon; any mean(d^2) above 1e-31 absorbs it exactly, so only an all-zero
+        # descriptor differs (0 here, NaN in `local`).
+        tiny = torch.finfo(torch.float32).tiny
+        d = d / torch.sqrt((d * d).mean(dim=-1, keepdim=True) + tiny) * (1.0 / math.sqrt(dd))
+        desc = d.reshape(B, gh * r, gw * r, dd)
+        conf = F.linear(hid, w[dd * r2 :], b[dd * r2 :]).reshape(B, gh, gw, r, r)
+        desc_conf = torch.exp(conf.transpose(2, 3).reshape(B, gh * r, gw * r))
+        vis = None
+        if cfg.has_vis:
+            vis = pixel_shuffle(self.head_vis(cat), cfg.patch, gh, gw)[:, 0]
+        return desc, desc_conf, vis
+
     def pointmap(self, hooks, onnx_friendly: bool = False):
         """hooks: 4 token maps -> pts3d [B,H,W,3], conf [B,H,W]."""
         gh, gw = self.cfg.grid
@@ -304,7 +380,7 @@ class Head(nn.Module):
 
 # ----------------------------------------------------------------------------- network
 class PointSt3RNet(nn.Module):
-    def __init__(self, cfg: NetConfig):
+    def __init__(self, cfg: NetConfig, init: str = "train"):
         super().__init__()
         cfg.validate()
         self.cfg = cfg
@@ -328,7 +404,10 @@ class PointSt3RNet(nn.Module):
         if not any(p.is_meta for p in self.parameters()):
             self.apply(_init_weights)
             self._scale_output_convs()
-            self._symmetric_init()
+            if init == "train":
+                self._symmetric_init()
+            elif init != "random":
+                raise ValueError(f"init must be 'train' or 'random', got {init!r}")
 
     # RoPE tables are non-persistent buffers (not in the state dict), recomputed for the grid.
     def reset_rope(self, device=None):
@@ -441,9 +520,11 @@ def count_params(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def build_model(cfg: NetConfig, device=None) -> PointSt3RNet:
+def build_model(cfg: NetConfig, device=None, init: str = "train") -> PointSt3RNet:
+    """init: 'train' (sub-pixel-tied, symmetric views: see PointSt3RNet._symmetric_init) or
+    'random' (every weight drawn independently: the golden files' test models)."""
     if device is not None and torch.device(device).type == "meta":
         with torch.device("meta"):
-            m = PointSt3RNet(cfg)
+            m = PointSt3RNet(cfg, init=init)
         return m
-    return PointSt3RNet(cfg)
+    return PointSt3RNet(cfg, init=init)

@@ -54,7 +54,7 @@ def test_identical_frames_track_themselves():
     only if the two decoder stacks were equal, so build a model whose view-2 weights copy view 1's)."""
     cfg = get_config("tiny")
     torch.manual_seed(0)
-    net = build_model(cfg).eval()
+    net = build_model(cfg, init="random").eval()
     net.dec_blocks2.load_state_dict(net.dec_blocks.state_dict())
     net.downstream_head2.load_state_dict(net.downstream_head1.state_dict())
     rng = np.random.default_rng(0)

@@ -120,7 +120,26 @@ pub struct Network {
     std: [f32; 3],
 }
 
+/// Process-wide tract settings, applied once before the first graph is loaded. Each stays
+/// overridable by its environment variable (tract reads the environment before these).
+///
+/// * `TRACT_KEPT_PACK_BYTES=0`: by default a run state keeps every matmul pack node's packed
+///   operand between runs (up to 64 MiB) to repack it in place. On our graphs (48 pack nodes
+///   in the encoder, 130 in the decoder) refilling those long-lived buffers is slower than
+///   packing into memory just freed (likely still in cache): the encoder's packing drops from
+///   3.8 to 1.5 ms a run, and keeping none makes the small model's encoder ~10% and decoder
+///   ~9% faster (one thread, AVX-512 Xeon; `examples/profile_graph.rs --time-only`, with and
+///   without `TRACT_KEPT_PACK_BYTES=67108864`).
+fn tract_settings() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // Fails only where something else in the process already set it globally: theirs stays.
+        let _ = tract_onnx::tract_core::knobs::set_config_global("TRACT_KEPT_PACK_BYTES", "0");
+    });
+}
+
 fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
+    tract_settings();
     let mut model = tract_onnx::onnx()
         .model_for_path(path)
         .map_err(|e| tract_err(path, "cannot load ONNX graph", e))?;
