@@ -61,7 +61,10 @@ fn committed_model_matches_pytorch() {
         .map(|(x, y)| (x - y).abs())
         .fold(0f32, f32::max);
     eprintln!("max abs diff: desc1 {e1:e}, desc2 {e2:e}, vis1 {ev:e}");
-    assert!(e1 < 1e-4 && e2 < 1e-4 && ev < 1e-3, "desc1 {e1}, desc2 {e2}, vis1 {ev}");
+    assert!(
+        e1 < 1e-4 && e2 < 1e-4 && ev < 1e-3,
+        "desc1 {e1}, desc2 {e2}, vis1 {ev}"
+    );
 
     // The reference tracker's tracks on the six frames.
     let q = z.read_f32("queries", 2).unwrap();
@@ -76,9 +79,13 @@ fn committed_model_matches_pytorch() {
             y: r[2] + 0.5,
         })
         .collect();
-    let mut tracker =
-        PointTracker::new(net.clone(), images[0].dimensions(), &queries, TrackerOptions::default())
-            .unwrap();
+    let mut tracker = PointTracker::new(
+        net.clone(),
+        images[0].dimensions(),
+        &queries,
+        TrackerOptions::default(),
+    )
+    .unwrap();
     tracker.push_frames(&images).unwrap();
     let tracks = tracker.tracks().unwrap();
     let (mut same, mut compared, mut vis_same) = (0, 0, 0);
@@ -97,6 +104,9 @@ fn committed_model_matches_pytorch() {
     let total = queries.len() * images.len();
     eprintln!("same argmax {same}/{compared} (clear margins), same visibility {vis_same}/{total}");
     assert!(compared >= total / 2);
-    assert_eq!(same, compared, "identical argmax wherever the best match is clear");
+    assert_eq!(
+        same, compared,
+        "identical argmax wherever the best match is clear"
+    );
     assert_eq!(vis_same, total);
 }

@@ -166,11 +166,14 @@ def export_bundle(net: PointSt3RNet, out_dir, *, name: str | None = None, source
     for gname in graphs:
         mod, ex = modules[gname]
         meta_graphs[gname] = _export_one(mod, ex, specs[gname], out_dir, gname)
+    # Only the graphs and their weights: other files in the folder (a model card, a loss
+    # curve) are not part of the bundle and may change without invalidating it.
     files = {}
-    for f in sorted(os.listdir(out_dir)):
-        p = out_dir / f
-        if p.is_file() and f != "model.json":
-            files[f] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+    for g in meta_graphs.values():
+        for f in (g["file"], g["data"]):
+            if f is not None:
+                p = out_dir / f
+                files[f] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
     meta = {
         "format": "pointst3r-bundle",
         "version": 1,

@@ -129,7 +129,8 @@ def train(args) -> dict:
         fixed = b0["meta"]
     net.train()
     t0 = time.time()
-    log_f = open(out / "losses.jsonl", "a")
+    # a fresh run (not --resume) starts a fresh log
+    log_f = open(out / "losses.jsonl", "a" if args.resume else "w")
     for step in range(start, args.steps):
         rng = np.random.default_rng([args.seed, step])
         torch.manual_seed(args.seed * 1_000_003 + step)
