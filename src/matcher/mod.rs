@@ -366,6 +366,13 @@ mod tests {
         (0..c * h * w).map(|_| rng.next()).collect()
     }
 
+    /// So that the kernel tests below do cover NEON when run on aarch64 (scripts/test-aarch64.sh).
+    #[test]
+    #[cfg(target_arch = "aarch64")]
+    fn neon_is_tested_on_aarch64() {
+        assert!(Isa::supported().contains(&Isa::Neon));
+    }
+
     #[test]
     fn every_kernel_equals_scalar_exactly() {
         let mut rng = Lcg(1);
