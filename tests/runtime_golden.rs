@@ -59,24 +59,12 @@ fn descriptors_match_pytorch() {
 fn tracks_match_the_reference_tracker() {
     let net = Network::load(&Bundle::open(golden().join("tiny")).unwrap()).unwrap();
     let tracker = ModelTracker::new(net);
-    let mut z = NpzReader::open(golden().join("tiny_video.npz")).unwrap();
-    let frames = z.read_f32("frames", 4).unwrap();
-    let queries = z.read_f32("queries", 2).unwrap();
+    // Golden queries are (t, x, y) in network pixels; `golden_video` makes them raster pixels.
+    let (images, q, mut z) = golden_video();
     let want = z.read_f32("tracks", 3).unwrap();
     let visible = z.read_bool("visible", 2).unwrap();
     let margin = z.read_f32("sim_margin", 2).unwrap();
-    let t_len = frames.shape()[0];
-    let images: Vec<_> = (0..t_len).map(|t| rgb(&frames, t)).collect();
-    // Golden queries are (t, x, y) in network pixels (centres at integers); frames are at the
-    // network's size, so raster coordinates are those + 0.5.
-    let q: Vec<Query> = queries
-        .outer_iter()
-        .map(|r| Query {
-            t: r[0] as usize,
-            x: r[1] + 0.5,
-            y: r[2] + 0.5,
-        })
-        .collect();
+    let t_len = images.len();
     let pred = tracker.track(&images, &q).unwrap().to_prediction();
     let (mut same, mut compared) = (0, 0);
     for i in 0..q.len() {
@@ -101,6 +89,8 @@ fn tracks_match_the_reference_tracker() {
     );
 }
 
+/// The golden video's frames and queries. Golden queries are (t, x, y) in network pixels
+/// (centres at integers); frames are at the network's size, so raster coordinates are + 0.5.
 fn golden_video() -> (Vec<image::RgbImage>, Vec<Query>, NpzReader) {
     let mut z = NpzReader::open(golden().join("tiny_video.npz")).unwrap();
     let frames = z.read_f32("frames", 4).unwrap();
