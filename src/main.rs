@@ -36,6 +36,31 @@ enum Command {
     Show(ShowArgs),
     /// Track points through a video (a folder of frames or a video file) with a model bundle.
     Track(TrackArgs),
+    /// Write an fp16 / int8 / int8-weights variant of an fp32 model bundle.
+    Quantize(QuantizeArgs),
+}
+
+#[derive(Args)]
+struct QuantizeArgs {
+    /// The fp32 model bundle to start from.
+    #[arg(long)]
+    model: PathBuf,
+    /// Target precision: fp16 (f16 storage), int8 (int8 matmuls), int8-weights (int8
+    /// storage, f32 compute).
+    #[arg(long, value_parser = ["fp16", "int8", "int8-weights"])]
+    to: String,
+    /// Layers kept in f32: node names containing any of these (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    keep_float: Vec<String>,
+    /// int8 activation scales per tensor instead of per token.
+    #[arg(long)]
+    per_tensor: bool,
+    /// Name of the new bundle (default: the source's with the precision as suffix).
+    #[arg(long)]
+    name: Option<String>,
+    /// The new bundle's folder (must not exist, or be empty).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -212,6 +237,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => cmd_eval(a),
         Command::Show(a) => cmd_show(a),
         Command::Track(a) => cmd_track(a),
+        Command::Quantize(a) => cmd_quantize(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -704,5 +730,41 @@ fn cmd_track(a: TrackArgs) -> Result<()> {
         frames as f64 / secs.max(1e-9),
         loaded.as_secs_f64()
     );
+    Ok(())
+}
+
+fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
+    use pointst3r_quantize::{quantize_bundle, BundleOptions, Precision};
+    let precision = Precision::parse(&a.to).expect("clap checked the value");
+    // Validate the source the way the runtime will read it (checksums included).
+    Bundle::open(&a.model).with_context(|| format!("opening {}", a.model.display()))?;
+    let opts = BundleOptions {
+        precision,
+        keep_float: a.keep_float,
+        per_token: !a.per_tensor,
+        name: a.name,
+    };
+    let r = quantize_bundle(&a.model, &a.out, &opts)?;
+    for (g, layers) in &r.graphs {
+        let count = |p: &str| layers.iter().filter(|l| l.precision == p).count();
+        eprintln!(
+            "{g}: {} weighted layers: {} int8, {} int8-weights, {} fp16, {} fp32",
+            layers.len(),
+            count("int8"),
+            count("int8-weights"),
+            count("fp16"),
+            count("fp32")
+        );
+    }
+    eprintln!(
+        "wrote {} ({}): {:.1} MB, {:.2}x smaller than the source",
+        r.out.display(),
+        r.name,
+        r.bytes_out as f64 / 1e6,
+        r.bytes_in as f64 / r.bytes_out.max(1) as f64
+    );
+    // The new bundle must open and load like any other.
+    let b = Bundle::open(&r.out).with_context(|| format!("checking {}", r.out.display()))?;
+    Network::load(&b).with_context(|| format!("loading {}", r.out.display()))?;
     Ok(())
 }

@@ -1,7 +1,23 @@
-//! The pointst3r quantizer: reads a model bundle's ONNX graphs and writes fp16 / int8 variants.
+//! The pointst3r quantizer: reads a model bundle's ONNX graphs (`tract_onnx::pb`) and writes
+//! fp16 / int8 / int8-weights variants as new bundles with their own model cards.
 //!
-//! The quantizer itself is built in the quantization issue; this crate holds the precision
-//! vocabulary shared by the runtime and the quantizer.
+//! * `fp16`: f32 initialisers stored as f16 with a `Cast` in front; compute stays f32 on x86
+//!   (the runtime folds the casts at load: no per-run casts).
+//! * `int8-weights`: weights int8, symmetric, one scale per output channel, dequantised by a
+//!   `Cast` + `Mul` the runtime folds at load: int8 on disk, f32 compute.
+//! * `int8`: as `int8-weights` for the convolutions; every MatMul with a constant weight
+//!   computed in int8: dynamic symmetric activation scales (per token by default),
+//!   `MatMulInteger`, rescale by activation scale x per-channel weight scale in f32. LayerNorm,
+//!   Softmax, GELU, residual adds and the attention products (no constant weight) stay f32.
+
+pub mod bundle;
+pub mod onnx_io;
+pub mod passes;
+
+use std::path::{Path, PathBuf};
+
+pub use bundle::{quantize_bundle, BundleOptions, BundleReport};
+pub use passes::{GraphOptions, LayerPrecision};
 
 /// Numeric precision of a model bundle's weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -30,6 +46,52 @@ impl Precision {
             .find(|p| p.as_str() == s)
     }
 }
+
+/// Quantizer errors: each names the file and, where there is one, the field.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: field `{field}`: {msg}", path.display())]
+    Field {
+        path: PathBuf,
+        field: String,
+        msg: String,
+    },
+    #[error("{}: {msg}", path.display())]
+    Format { path: PathBuf, msg: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl Error {
+    pub(crate) fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.as_ref().to_path_buf(),
+            source,
+        }
+    }
+    pub(crate) fn field(path: impl AsRef<Path>, field: &str, msg: impl Into<String>) -> Self {
+        Error::Field {
+            path: path.as_ref().to_path_buf(),
+            field: field.into(),
+            msg: msg.into(),
+        }
+    }
+    pub(crate) fn format(path: impl AsRef<Path>, msg: impl Into<String>) -> Self {
+        Error::Format {
+            path: path.as_ref().to_path_buf(),
+            msg: msg.into(),
+        }
+    }
+}
+
+/// The quantizer's result type.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 #[cfg(test)]
 mod tests {

@@ -2,6 +2,8 @@
 
 pub mod bundle;
 pub mod net;
+pub mod optimize;
+pub mod qops;
 pub mod resize;
 pub mod tracker;
 

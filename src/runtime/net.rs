@@ -148,8 +148,7 @@ fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
             .with_input_fact(i, f32::fact(shape.clone()).into())
             .map_err(|e| tract_err(path, "bad input", e))?;
     }
-    model
-        .into_optimized()
+    super::optimize::optimize(model)
         .map_err(|e| tract_err(path, "cannot optimise graph", e))?
         .into_runnable()
         .map_err(|e| tract_err(path, "cannot plan graph", e))
