@@ -38,6 +38,21 @@ enum Command {
     Track(TrackArgs),
     /// Write an fp16 / int8 / int8-weights variant of an fp32 model bundle.
     Quantize(QuantizeArgs),
+    /// The CPU's features, the kernels tract chose for a bundle and its precision per layer.
+    Info(InfoArgs),
+}
+
+#[derive(Args)]
+struct InfoArgs {
+    /// Model bundle (default: the committed default model at --precision).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Which committed variant of the default model (without --model).
+    #[arg(long, value_parser = ["fp32", "fp16", "int8"], conflicts_with = "model")]
+    precision: Option<String>,
+    /// List every weighted layer with its precision.
+    #[arg(long)]
+    layers: bool,
 }
 
 #[derive(Args)]
@@ -68,6 +83,9 @@ struct TrackArgs {
     /// Model bundle (a folder with model.json); default: the committed models/pointst3r-small.
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Which committed variant of the default model (without --model): fp32, fp16 or int8.
+    #[arg(long, value_parser = ["fp32", "fp16", "int8"], conflicts_with = "model")]
+    precision: Option<String>,
     /// A folder of JPEG/PNG frames (name order) or a video file (decoded by ffmpeg).
     #[arg(long)]
     frames: PathBuf,
@@ -180,6 +198,9 @@ struct EvalArgs {
     /// tracker option at all, the committed models/pointst3r-small.
     #[arg(long, conflicts_with = "predictions")]
     model: Option<PathBuf>,
+    /// Which committed variant of the default model to track with (without --model).
+    #[arg(long, value_parser = ["fp32", "fp16", "int8"], conflicts_with_all = ["model", "predictions", "tracker"])]
+    precision: Option<String>,
     /// Sub-pixel refinement of each match (with --model).
     #[arg(long)]
     refine: bool,
@@ -238,6 +259,7 @@ fn main() -> ExitCode {
         Command::Show(a) => cmd_show(a),
         Command::Track(a) => cmd_track(a),
         Command::Quantize(a) => cmd_quantize(a),
+        Command::Info(a) => cmd_info(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -421,10 +443,11 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         (None, None) => {
             let dir = match &a.model {
                 Some(d) => d.clone(),
-                None => default_model()?,
+                None => default_model(a.precision.as_deref())?,
             };
             let bundle = Bundle::open(&dir)
                 .with_context(|| format!("opening model bundle {}", dir.display()))?;
+            warn_if_slow(&bundle);
             let mut opts = TrackerOptions {
                 refine: a.refine,
                 ..TrackerOptions::default()
@@ -554,15 +577,23 @@ fn draw_video(
     Ok(())
 }
 
-/// The committed default bundle: `$POINTST3R_MODEL`, else `models/pointst3r-small` of this
-/// source tree, else of the current folder.
-fn default_model() -> Result<PathBuf> {
-    if let Some(p) = std::env::var_os("POINTST3R_MODEL") {
-        return Ok(PathBuf::from(p));
-    }
+/// The committed default bundle at `precision` (fp32 when `None`): for fp32
+/// `$POINTST3R_MODEL` if set, else `models/pointst3r-small` (`-fp16`, `-int8` for the
+/// variants) of this source tree, else of the current folder.
+fn default_model(precision: Option<&str>) -> Result<PathBuf> {
+    let suffix = match precision.unwrap_or("fp32") {
+        "fp32" => {
+            if let Some(p) = std::env::var_os("POINTST3R_MODEL") {
+                return Ok(PathBuf::from(p));
+            }
+            String::new()
+        }
+        p => format!("-{p}"),
+    };
+    let name = format!("models/pointst3r-small{suffix}");
     let candidates = [
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("models/pointst3r-small"),
-        PathBuf::from("models/pointst3r-small"),
+        Path::new(env!("CARGO_MANIFEST_DIR")).join(&name),
+        PathBuf::from(&name),
     ];
     candidates
         .iter()
@@ -642,7 +673,7 @@ fn cmd_track(a: TrackArgs) -> Result<()> {
     }
     let dir = match &a.model {
         Some(d) => d.clone(),
-        None => default_model()?,
+        None => default_model(a.precision.as_deref())?,
     };
     let mut opts = TrackerOptions {
         three_d: a.three_d,
@@ -655,6 +686,7 @@ fn cmd_track(a: TrackArgs) -> Result<()> {
     }
     let bundle =
         Bundle::open(&dir).with_context(|| format!("opening model bundle {}", dir.display()))?;
+    warn_if_slow(&bundle);
     let net = Network::load_with(&bundle, opts.load_options())
         .with_context(|| format!("loading model bundle {}", dir.display()))?;
     let loaded = start.elapsed();
@@ -766,5 +798,115 @@ fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
     // The new bundle must open and load like any other.
     let b = Bundle::open(&r.out).with_context(|| format!("checking {}", r.out.display()))?;
     Network::load(&b).with_context(|| format!("loading {}", r.out.display()))?;
+    Ok(())
+}
+
+/// Prints the CPU warning for `bundle`'s precision, if this CPU would run it slowly.
+fn warn_if_slow(bundle: &Bundle) {
+    let cpu = pointst3r::runtime::cpu::CpuFeatures::detect();
+    if let Some(w) = cpu.warning_for(&bundle.manifest().precision) {
+        eprintln!("pointst3r: {w}");
+    }
+}
+
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+fn cmd_info(a: InfoArgs) -> Result<()> {
+    use pointst3r::runtime::cpu::CpuFeatures;
+    let cpu = CpuFeatures::detect();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    println!("CPU: {} ({cores} logical cores)", cpu_name());
+    println!("features: {}", cpu.summary());
+    println!(
+        "int8 matmul kernels: {}",
+        if cpu.int8_fast() {
+            "fast here (VNNI / AMX / dot product)"
+        } else {
+            "SLOW here (no VNNI / AMX / dot product): prefer fp32 or int8-weights bundles"
+        }
+    );
+    let dir = match &a.model {
+        Some(m) => m.clone(),
+        None => default_model(a.precision.as_deref())?,
+    };
+    let bundle = Bundle::open(&dir).with_context(|| format!("opening {}", dir.display()))?;
+    let m = bundle.manifest();
+    let bytes: u64 = m.files.values().map(|f| f.bytes).sum();
+    println!(
+        "\nbundle: {} ({}), precision {}, {:.1} MB on disk, input {}x{}",
+        m.name,
+        dir.display(),
+        m.precision,
+        bytes as f64 / 1e6,
+        m.input.width,
+        m.input.height
+    );
+    let text = std::fs::read_to_string(bundle.manifest_path())?;
+    let json: serde_json::Value = serde_json::from_str(&text)?;
+    let layers = &json["quantization"]["layers"];
+    let net = Network::load_with(
+        &bundle,
+        pointst3r::runtime::LoadOptions {
+            pointmap: m.graphs.contains_key("pointmap"),
+        },
+    )
+    .with_context(|| format!("loading {}", dir.display()))?;
+    for (graph, kernels) in net.kernels() {
+        let mut counts = std::collections::BTreeMap::<String, usize>::new();
+        match layers[graph].as_array() {
+            Some(list) => {
+                for l in list {
+                    *counts
+                        .entry(l["precision"].as_str().unwrap_or("?").to_string())
+                        .or_default() += 1;
+                }
+            }
+            None => {
+                counts.insert(m.precision.clone(), 0);
+            }
+        }
+        let counts: Vec<String> = counts
+            .iter()
+            .map(|(p, n)| {
+                if *n > 0 {
+                    format!("{n} {p}")
+                } else {
+                    format!("all {p}")
+                }
+            })
+            .collect();
+        let kernels: Vec<String> = kernels.iter().map(|(k, n)| format!("{k} x{n}")).collect();
+        println!(
+            "  {graph}: layers {}; kernels: {}",
+            counts.join(", "),
+            kernels.join(", ")
+        );
+        if a.layers {
+            if let Some(list) = layers[graph].as_array() {
+                for l in list {
+                    println!(
+                        "    {:<14} {:<14} {:?} {}",
+                        l["precision"].as_str().unwrap_or("?"),
+                        l["op"].as_str().unwrap_or("?"),
+                        l["weight_shape"],
+                        l["node"].as_str().unwrap_or("?")
+                    );
+                }
+            }
+        }
+    }
+    if let Some(w) = cpu.warning_for(&m.precision) {
+        println!("\n{w}");
+    }
     Ok(())
 }

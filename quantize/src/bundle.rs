@@ -86,7 +86,11 @@ pub fn quantize_bundle(src: &Path, out: &Path, opts: &BundleOptions) -> Result<B
             .as_str()
             .ok_or_else(|| Error::field(&mpath, &format!("graphs.{gname}.file"), "missing"))?;
         let stem = file.strip_suffix(".onnx").ok_or_else(|| {
-            Error::field(&mpath, &format!("graphs.{gname}.file"), format!("`{file}` is not a .onnx file"))
+            Error::field(
+                &mpath,
+                &format!("graphs.{gname}.file"),
+                format!("`{file}` is not a .onnx file"),
+            )
         })?;
         let mut model = onnx_io::load(&src.join(file))?;
         let layers = quantize_model(&mut model, &gopts).map_err(|e| match e {
@@ -148,7 +152,10 @@ pub fn quantize_bundle(src: &Path, out: &Path, opts: &BundleOptions) -> Result<B
         bytes_in,
         bytes_out,
     };
-    write_new(&out.join("README.md"), model_card(&bundle, opts, &src_name).as_bytes())?;
+    write_new(
+        &out.join("README.md"),
+        model_card(&bundle, opts, &src_name).as_bytes(),
+    )?;
     Ok(bundle)
 }
 
@@ -172,7 +179,10 @@ fn model_card(r: &BundleReport, opts: &BundleOptions, src: &str) -> String {
         Precision::Fp32 => "",
     };
     if !opts.keep_float.is_empty() {
-        s += &format!("Kept in f32 (`--keep-float`): {}.\n\n", opts.keep_float.join(", "));
+        s += &format!(
+            "Kept in f32 (`--keep-float`): {}.\n\n",
+            opts.keep_float.join(", ")
+        );
     }
     s += "| graph | layers | fp32 | fp16 | int8-weights | int8 |\n|---|---|---|---|---|---|\n";
     for (g, layers) in &r.graphs {

@@ -73,17 +73,20 @@ fn inline_tensor(
         };
         let offset = num("offset")?.unwrap_or(0);
         let length = num("length")?.unwrap_or(data.len().saturating_sub(offset));
-        let end = offset.checked_add(length).filter(|&e| e <= data.len()).ok_or_else(|| {
-            Error::format(
-                &file,
-                format!(
-                    "initializer `{}` wants bytes {offset}..{} of a {}-byte file",
-                    t.name,
-                    offset as u128 + length as u128,
-                    data.len()
-                ),
-            )
-        })?;
+        let end = offset
+            .checked_add(length)
+            .filter(|&e| e <= data.len())
+            .ok_or_else(|| {
+                Error::format(
+                    &file,
+                    format!(
+                        "initializer `{}` wants bytes {offset}..{} of a {}-byte file",
+                        t.name,
+                        offset as u128 + length as u128,
+                        data.len()
+                    ),
+                )
+            })?;
         t.raw_data = data[offset..end].to_vec();
         t.external_data.clear();
         t.data_location = None;

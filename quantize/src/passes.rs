@@ -8,8 +8,8 @@ use std::collections::{HashMap, HashSet};
 
 use half::f16;
 use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto,
-    ModelProto, NodeProto, TensorProto,
+    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, ModelProto,
+    NodeProto, TensorProto,
 };
 
 use crate::onnx_io::{f16_tensor, f32_tensor, f32_values, i64_tensor, i8_tensor};
@@ -44,13 +44,21 @@ pub struct LayerPrecision {
 /// The weighted layers of a graph (MatMul / Conv / ConvTranspose / Gemm with a constant
 /// weight), in node order.
 pub fn weighted_layers(graph: &GraphProto) -> Vec<(usize, String, Vec<i64>)> {
-    let inits: HashMap<&str, &TensorProto> =
-        graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+    let inits: HashMap<&str, &TensorProto> = graph
+        .initializer
+        .iter()
+        .map(|t| (t.name.as_str(), t))
+        .collect();
     graph
         .node
         .iter()
         .enumerate()
-        .filter(|(_, n)| matches!(n.op_type.as_str(), "MatMul" | "Conv" | "ConvTranspose" | "Gemm"))
+        .filter(|(_, n)| {
+            matches!(
+                n.op_type.as_str(),
+                "MatMul" | "Conv" | "ConvTranspose" | "Gemm"
+            )
+        })
         .filter_map(|(i, n)| {
             let w = inits.get(n.input.get(1)?.as_str())?;
             (w.data_type == DataType::Float as i32 && w.dims.len() >= 2)
@@ -71,6 +79,7 @@ pub fn quantize_model(model: &mut ModelProto, opts: &GraphOptions) -> Result<Vec
         .graph
         .as_mut()
         .ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+    let constants = dedupe_constants(graph);
     let layers = match opts.precision {
         Precision::Fp32 => weighted_layers(graph)
             .into_iter()
@@ -81,7 +90,7 @@ pub fn quantize_model(model: &mut ModelProto, opts: &GraphOptions) -> Result<Vec
                 precision: "fp32".into(),
             })
             .collect(),
-        Precision::Fp16 => to_fp16(graph, opts),
+        Precision::Fp16 => to_fp16(graph, opts, &constants),
         Precision::Int8Weights => to_int8(graph, opts, false, opset)?,
         Precision::Int8 => to_int8(graph, opts, true, opset)?,
     };
@@ -111,7 +120,13 @@ fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
     }
 }
 
-fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str], attrs: Vec<AttributeProto>) -> NodeProto {
+fn node(
+    op: &str,
+    name: &str,
+    inputs: &[&str],
+    outputs: &[&str],
+    attrs: Vec<AttributeProto>,
+) -> NodeProto {
     NodeProto {
         op_type: op.into(),
         name: name.into(),
@@ -125,12 +140,19 @@ fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str], attrs: Vec<Attr
 /// fp16 storage: every f32 initialiser of 16 values or more becomes f16 (clipped to
 /// +-65504) with a `Cast` to f32 in front of its users. Compute stays f32 (LayerNorm and
 /// Softmax included); the runtime folds the casts at load.
-fn to_fp16(graph: &mut GraphProto, opts: &GraphOptions) -> Vec<LayerPrecision> {
+fn to_fp16(
+    graph: &mut GraphProto,
+    opts: &GraphOptions,
+    constants: &HashSet<String>,
+) -> Vec<LayerPrecision> {
     let layers = weighted_layers(graph);
+    // Kept f32: weights of --keep-float layers, and the graph's own constants (RoPE tables,
+    // interpolation matrices: small once deduplicated).
     let kept: HashSet<String> = layers
         .iter()
         .filter(|(_, name, _)| keep(opts, name))
         .map(|(i, _, _)| graph.node[*i].input[1].clone())
+        .chain(constants.iter().cloned())
         .collect();
     let mut casts = Vec::new();
     for t in &mut graph.initializer {
@@ -138,7 +160,10 @@ fn to_fp16(graph: &mut GraphProto, opts: &GraphOptions) -> Vec<LayerPrecision> {
             continue;
         }
         let Some(v) = f32_values(t) else { continue };
-        let h: Vec<f16> = v.iter().map(|x| f16::from_f32(x.clamp(-F16_MAX, F16_MAX))).collect();
+        let h: Vec<f16> = v
+            .iter()
+            .map(|x| f16::from_f32(x.clamp(-F16_MAX, F16_MAX)))
+            .collect();
         let name = t.name.clone();
         let stored = format!("{name}.f16");
         *t = f16_tensor(&stored, &t.dims.clone(), &h);
@@ -173,7 +198,10 @@ pub fn quantize_per_axis(w: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, Vec<
         let c = (i / inner) % n;
         amax[c] = amax[c].max(v.abs());
     }
-    let scale: Vec<f32> = amax.iter().map(|&m| if m > 0.0 { m / 127.0 } else { 1.0 }).collect();
+    let scale: Vec<f32> = amax
+        .iter()
+        .map(|&m| if m > 0.0 { m / 127.0 } else { 1.0 })
+        .collect();
     let q = w
         .iter()
         .enumerate()
@@ -198,15 +226,22 @@ fn padded_n(n: i64) -> i64 {
 /// matmul itself in int8 (dynamic symmetric activation scales, `MatMulInteger`, rescale in
 /// f32); Conv / ConvTranspose / Gemm weights and (without `compute`) MatMul weights int8 in
 /// storage only (`Cast` + `Mul` by the per-channel scale, folded by the runtime at load).
-fn to_int8(graph: &mut GraphProto, opts: &GraphOptions, compute: bool, opset: i64) -> Result<Vec<LayerPrecision>> {
+fn to_int8(
+    graph: &mut GraphProto,
+    opts: &GraphOptions,
+    compute: bool,
+    opset: i64,
+) -> Result<Vec<LayerPrecision>> {
     let layers = weighted_layers(graph);
-    let users: HashMap<String, usize> = graph.node.iter().flat_map(|n| n.input.iter()).fold(
-        HashMap::new(),
-        |mut m, i| {
-            *m.entry(i.clone()).or_default() += 1;
-            m
-        },
-    );
+    let users: HashMap<String, usize> =
+        graph
+            .node
+            .iter()
+            .flat_map(|n| n.input.iter())
+            .fold(HashMap::new(), |mut m, i| {
+                *m.entry(i.clone()).or_default() += 1;
+                m
+            });
     let inits: HashMap<String, usize> = graph
         .initializer
         .iter()
@@ -224,7 +259,9 @@ fn to_int8(graph: &mut GraphProto, opts: &GraphOptions, compute: bool, opset: i6
         let op = n.op_type.clone();
         let wname = n.input[1].clone();
         let w = f32_values(&graph.initializer[inits[&wname]]).ok_or_else(|| {
-            Error::Invalid(format!("initializer `{wname}` of node `{name}`: not f32 data"))
+            Error::Invalid(format!(
+                "initializer `{wname}` of node `{name}`: not f32 data"
+            ))
         })?;
         let prec;
         if keep(opts, &name) {
@@ -254,23 +291,71 @@ fn to_int8(graph: &mut GraphProto, opts: &GraphOptions, compute: bool, opset: i6
                     inputs.push(t("axes"));
                 }
                 let inputs: Vec<&str> = inputs.iter().map(|s| s.as_str()).collect();
-                nodes.push(node("ReduceMax", &t("amax"), &inputs, &[&t("amax")], vec![attr_int("keepdims", 1)]));
+                nodes.push(node(
+                    "ReduceMax",
+                    &t("amax"),
+                    &inputs,
+                    &[&t("amax")],
+                    vec![attr_int("keepdims", 1)],
+                ));
             } else {
                 let mut attrs = vec![attr_int("keepdims", 1)];
                 if !axes.is_empty() {
                     attrs.push(attr_ints("axes", &axes));
                 }
-                nodes.push(node("ReduceMax", &t("amax"), &[&t("abs")], &[&t("amax")], attrs));
+                nodes.push(node(
+                    "ReduceMax",
+                    &t("amax"),
+                    &[&t("abs")],
+                    &[&t("amax")],
+                    attrs,
+                ));
             }
             nodes.extend([
-                node("Max", &t("amax_eps"), &[&t("amax"), "pointst3r.q.eps"], &[&t("amax_eps")], vec![]),
-                node("Div", &t("scale"), &[&t("amax_eps"), "pointst3r.q.127"], &[&t("scale")], vec![]),
+                node(
+                    "Max",
+                    &t("amax_eps"),
+                    &[&t("amax"), "pointst3r.q.eps"],
+                    &[&t("amax_eps")],
+                    vec![],
+                ),
+                node(
+                    "Div",
+                    &t("scale"),
+                    &[&t("amax_eps"), "pointst3r.q.127"],
+                    &[&t("scale")],
+                    vec![],
+                ),
                 node("Div", &t("xs"), &[x, &t("scale")], &[&t("xs")], vec![]),
                 node("Round", &t("xr"), &[&t("xs")], &[&t("xr")], vec![]),
-                node("Cast", &t("xq"), &[&t("xr")], &[&t("xq")], vec![attr_int("to", DataType::Int8 as i64)]),
-                node("MatMulInteger", &t("acc"), &[&t("xq"), &t("w")], &[&t("acc")], vec![]),
-                node("Cast", &t("accf"), &[&t("acc")], &[&t("accf")], vec![attr_int("to", DataType::Float as i64)]),
-                node("Mul", &t("yw"), &[&t("accf"), &t("ws")], &[&t("yw")], vec![]),
+                node(
+                    "Cast",
+                    &t("xq"),
+                    &[&t("xr")],
+                    &[&t("xq")],
+                    vec![attr_int("to", DataType::Int8 as i64)],
+                ),
+                node(
+                    "MatMulInteger",
+                    &t("acc"),
+                    &[&t("xq"), &t("w")],
+                    &[&t("acc")],
+                    vec![],
+                ),
+                node(
+                    "Cast",
+                    &t("accf"),
+                    &[&t("acc")],
+                    &[&t("accf")],
+                    vec![attr_int("to", DataType::Float as i64)],
+                ),
+                node(
+                    "Mul",
+                    &t("yw"),
+                    &[&t("accf"), &t("ws")],
+                    &[&t("yw")],
+                    vec![],
+                ),
             ]);
             let mut last = t("yw");
             if np != nn {
@@ -302,8 +387,20 @@ fn to_int8(graph: &mut GraphProto, opts: &GraphOptions, compute: bool, opset: i6
                 let sn = format!("{wname}.q8scale");
                 new_inits.push(i8_tensor(&qn, &dims, &q));
                 new_inits.push(f32_tensor(&sn, &sdims, &s));
-                front.push(node("Cast", &format!("{wname}.q8cast"), &[&qn], &[&format!("{wname}.q8f")], vec![attr_int("to", DataType::Float as i64)]));
-                front.push(node("Mul", &format!("{wname}.q8mul"), &[&format!("{wname}.q8f"), &sn], &[&wname], vec![]));
+                front.push(node(
+                    "Cast",
+                    &format!("{wname}.q8cast"),
+                    &[&qn],
+                    &[&format!("{wname}.q8f")],
+                    vec![attr_int("to", DataType::Float as i64)],
+                ));
+                front.push(node(
+                    "Mul",
+                    &format!("{wname}.q8mul"),
+                    &[&format!("{wname}.q8f"), &sn],
+                    &[&wname],
+                    vec![],
+                ));
             }
         }
         report.push(LayerPrecision {
@@ -332,6 +429,60 @@ fn to_int8(graph: &mut GraphProto, opts: &GraphOptions, compute: bool, opset: i6
     Ok(report)
 }
 
+/// `Constant` nodes of 1 KiB or more become initialisers, and initialisers with identical
+/// contents (type, shape, bytes) are merged into the first (the export repeats each RoPE
+/// table in every attention block: 88 copies of 48 KiB in the small bundle). Returns the
+/// names of the initialisers that came from `Constant` nodes.
+fn dedupe_constants(graph: &mut GraphProto) -> HashSet<String> {
+    let mut from_constants = HashSet::new();
+    let mut moved = Vec::new();
+    graph.node.retain(|n| {
+        if n.op_type == "Constant"
+            && n.output.len() == 1
+            && n.attribute.len() == 1
+            && n.attribute[0].name == "value"
+        {
+            if let Some(t) = &n.attribute[0].t {
+                if t.raw_data.len() >= 1024 {
+                    let mut t = t.clone();
+                    t.name = n.output[0].clone();
+                    from_constants.insert(t.name.clone());
+                    moved.push(t);
+                    return false;
+                }
+            }
+        }
+        true
+    });
+    graph.initializer.extend(moved);
+    let mut first: HashMap<(i32, Vec<i64>, &[u8]), String> = HashMap::new();
+    let mut rename: HashMap<String, String> = HashMap::new();
+    for t in &graph.initializer {
+        if t.raw_data.len() < 1024 {
+            continue;
+        }
+        match first.entry((t.data_type, t.dims.clone(), t.raw_data.as_slice())) {
+            std::collections::hash_map::Entry::Occupied(e) => {
+                rename.insert(t.name.clone(), e.get().clone());
+            }
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert(t.name.clone());
+            }
+        }
+    }
+    drop(first);
+    for n in &mut graph.node {
+        for i in &mut n.input {
+            if let Some(r) = rename.get(i) {
+                *i = r.clone();
+            }
+        }
+    }
+    graph.initializer.retain(|t| !rename.contains_key(&t.name));
+    from_constants.retain(|n| !rename.contains_key(n));
+    from_constants
+}
+
 fn drop_unused_initializers(graph: &mut GraphProto) {
     let used: HashSet<&str> = graph
         .node
@@ -339,7 +490,11 @@ fn drop_unused_initializers(graph: &mut GraphProto) {
         .flat_map(|n| n.input.iter().map(|s| s.as_str()))
         .chain(graph.output.iter().map(|o| o.name.as_str()))
         .collect();
-    let keep: Vec<bool> = graph.initializer.iter().map(|t| used.contains(t.name.as_str())).collect();
+    let keep: Vec<bool> = graph
+        .initializer
+        .iter()
+        .map(|t| used.contains(t.name.as_str()))
+        .collect();
     let mut it = keep.iter();
     graph.initializer.retain(|_| *it.next().unwrap());
 }

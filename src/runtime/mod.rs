@@ -1,6 +1,7 @@
 //! The runtime: model bundles, the network's graphs under tract, and the tracker.
 
 pub mod bundle;
+pub mod cpu;
 pub mod net;
 pub mod optimize;
 pub mod qops;

@@ -138,6 +138,31 @@ fn tract_settings() {
     });
 }
 
+/// The matmul kernels (`OptMatMul ... with [kernel]`) and our fused ops in a plan.
+fn plan_kernels(plan: &Plan) -> std::collections::BTreeMap<String, usize> {
+    let mut m = std::collections::BTreeMap::new();
+    for node in &plan.model().nodes {
+        let name = node.op.name();
+        if name.starts_with("pointst3r.") {
+            *m.entry(name.to_string()).or_default() += 1;
+        }
+        if name == "OptMatMul" {
+            for line in node.op.info().unwrap_or_default() {
+                let mut rest = line.as_str();
+                while let Some(i) = rest.find("with [") {
+                    let tail = &rest[i + 6..];
+                    let Some(j) = tail.find(']') else { break };
+                    for k in tail[..j].split(',') {
+                        *m.entry(k.trim().to_string()).or_default() += 1;
+                    }
+                    rest = &tail[j..];
+                }
+            }
+        }
+    }
+    m
+}
+
 fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
     tract_settings();
     let mut model = tract_onnx::onnx()
@@ -241,6 +266,19 @@ impl Network {
     /// The bundle this network came from.
     pub fn bundle(&self) -> &Bundle {
         &self.bundle
+    }
+
+    /// Per loaded graph (`encoder`, `decoder`, `pointmap`): the matmul kernels tract chose
+    /// for it, with how many matmuls use each, and how many nodes of each of our own ops.
+    pub fn kernels(&self) -> Vec<(&'static str, std::collections::BTreeMap<String, usize>)> {
+        let mut out = vec![
+            ("encoder", plan_kernels(&self.encoder)),
+            ("decoder", plan_kernels(&self.decoder)),
+        ];
+        if let Some(p) = &self.pointmap {
+            out.push(("pointmap", plan_kernels(p)));
+        }
+        out
     }
 
     /// The network's input (width, height); descriptor maps have this size too.

@@ -10,9 +10,9 @@
 use std::collections::HashMap;
 
 use tract_onnx::prelude::*;
-use tract_onnx::tract_core::prelude::tract_data::TooEarly;
 use tract_onnx::tract_core::ops::konst::Const;
 use tract_onnx::tract_core::ops::source::TypedSource;
+use tract_onnx::tract_core::prelude::tract_data::TooEarly;
 
 /// Replaces every node whose inputs are all constant with the constant it evaluates to,
 /// whatever its size. One pass in evaluation order computes every constant-only value; one
@@ -108,7 +108,9 @@ mod tests {
         let n = 1280 * 1024;
         let mut m = TypedModel::default();
         let x = m.add_source("x", f32::fact([n]))?;
-        let w: Vec<half::f16> = (0..n).map(|i| half::f16::from_f32((i % 7) as f32)).collect();
+        let w: Vec<half::f16> = (0..n)
+            .map(|i| half::f16::from_f32((i % 7) as f32))
+            .collect();
         let w = m.add_const("w", tensor1(&w))?;
         let wf = m.wire_node("cast", cast(f32::datum_type()), &[w])?[0];
         let y = m.wire_node("add", math::add(), &[x, wf])?[0];

@@ -79,7 +79,13 @@ fn rescale_row(acc: &[i32], ws: &[f32], scale: f32, bias: Option<&[f32]>, y: &mu
 mod kernels {
     use super::*;
 
-    pub fn quantize_rows_scalar(x: &[f32], q: &mut [i8], k: usize, per_token: bool, scales: &mut [f32]) {
+    pub fn quantize_rows_scalar(
+        x: &[f32],
+        q: &mut [i8],
+        k: usize,
+        per_token: bool,
+        scales: &mut [f32],
+    ) {
         if per_token {
             for ((x, q), s) in x.chunks_exact(k).zip(q.chunks_exact_mut(k)).zip(scales) {
                 *s = abs_max(x).max(1e-12) / 127.0;
@@ -91,7 +97,15 @@ mod kernels {
         }
     }
 
-    pub fn rescale_rows_scalar(acc: &[i32], np: usize, ws: &[f32], scales: &[f32], bias: Option<&[f32]>, y: &mut [f32], n: usize) {
+    pub fn rescale_rows_scalar(
+        acc: &[i32],
+        np: usize,
+        ws: &[f32],
+        scales: &[f32],
+        bias: Option<&[f32]>,
+        y: &mut [f32],
+        n: usize,
+    ) {
         let per_row = scales.len() > 1;
         for (t, (a, y)) in acc.chunks_exact(np).zip(y.chunks_exact_mut(n)).enumerate() {
             let s = if per_row { scales[t] } else { scales[0] };
@@ -118,7 +132,11 @@ mod kernels {
         let mut lanes = [0f32; 8];
         // SAFETY: `lanes` holds 8 f32.
         unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), m) };
-        lanes.iter().copied().chain([abs_max(&x[n8..])]).fold(0f32, |a, b| if b > a { b } else { a })
+        lanes
+            .iter()
+            .copied()
+            .chain([abs_max(&x[n8..])])
+            .fold(0f32, |a, b| if b > a { b } else { a })
     }
 
     /// # Safety
@@ -146,7 +164,8 @@ mod kernels {
                 // per 128-bit lane, the permute puts the 16 bytes back in order.
                 let w = _mm256_packs_epi32(a, b);
                 let w = _mm256_permute4x64_epi64(w, 0b11_01_10_00);
-                let bytes = _mm_packs_epi16(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
+                let bytes =
+                    _mm_packs_epi16(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
                 _mm_storeu_si128(q.as_mut_ptr().add(i) as *mut __m128i, bytes);
             }
         }
@@ -157,7 +176,13 @@ mod kernels {
     /// The CPU must support AVX2 (checked by the caller).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    pub unsafe fn quantize_rows_avx2(x: &[f32], q: &mut [i8], k: usize, per_token: bool, scales: &mut [f32]) {
+    pub unsafe fn quantize_rows_avx2(
+        x: &[f32],
+        q: &mut [i8],
+        k: usize,
+        per_token: bool,
+        scales: &mut [f32],
+    ) {
         if per_token {
             for ((x, q), s) in x.chunks_exact(k).zip(q.chunks_exact_mut(k)).zip(scales) {
                 // SAFETY: AVX2 is present (the caller's contract); the chunks have equal length.
@@ -179,7 +204,15 @@ mod kernels {
     /// The CPU must support AVX2 (checked by the caller).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    pub unsafe fn rescale_rows_avx2(acc: &[i32], np: usize, ws: &[f32], scales: &[f32], bias: Option<&[f32]>, y: &mut [f32], n: usize) {
+    pub unsafe fn rescale_rows_avx2(
+        acc: &[i32],
+        np: usize,
+        ws: &[f32],
+        scales: &[f32],
+        bias: Option<&[f32]>,
+        y: &mut [f32],
+        n: usize,
+    ) {
         rescale_rows_scalar(acc, np, ws, scales, bias, y, n)
     }
 
@@ -192,7 +225,15 @@ mod kernels {
         quantize_rows_scalar(x, q, k, per_token, scales)
     }
 
-    pub fn rescale_rows(acc: &[i32], np: usize, ws: &[f32], scales: &[f32], bias: Option<&[f32]>, y: &mut [f32], n: usize) {
+    pub fn rescale_rows(
+        acc: &[i32],
+        np: usize,
+        ws: &[f32],
+        scales: &[f32],
+        bias: Option<&[f32]>,
+        y: &mut [f32],
+        n: usize,
+    ) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 is present (checked just above).
@@ -233,7 +274,13 @@ impl EvalOp for DynQuant {
         {
             let mut qv = q.try_as_plain_ram_mut()?;
             let mut sv = s.try_as_plain_ram_mut()?;
-            kernels::quantize_rows(xs, qv.as_slice_mut::<i8>()?, k, self.per_token, sv.as_slice_mut::<f32>()?);
+            kernels::quantize_rows(
+                xs,
+                qv.as_slice_mut::<i8>()?,
+                k,
+                self.per_token,
+                sv.as_slice_mut::<f32>()?,
+            );
         }
         Ok(tvec!(q.into_tvalue(), s.into_tvalue()))
     }
@@ -254,9 +301,15 @@ impl TypedOp for DynQuant {
 
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         let x = inputs[0];
-        ensure!(x.datum_type == f32::datum_type() && x.rank() >= 1, "DynQuant wants f32 of rank >= 1");
+        ensure!(
+            x.datum_type == f32::datum_type() && x.rank() >= 1,
+            "DynQuant wants f32 of rank >= 1"
+        );
         let dims: Vec<TDim> = x.shape.iter().cloned().collect();
-        Ok(tvec!(i8::fact(dims.clone()), f32::fact(self.scale_shape(&dims))))
+        Ok(tvec!(
+            i8::fact(dims.clone()),
+            f32::fact(self.scale_shape(&dims))
+        ))
     }
 }
 
@@ -265,7 +318,10 @@ impl Op for Rescale {
         "pointst3r.Rescale".into()
     }
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("out_n: {}, bias: {}", self.out_n, self.has_bias)])
+        Ok(vec![format!(
+            "out_n: {}, bias: {}",
+            self.out_n, self.has_bias
+        )])
     }
     op_as_typed_op!();
 }
@@ -288,7 +344,10 @@ impl EvalOp for Rescale {
             None
         };
         let rows = accs.len() / np.max(1);
-        ensure!(ws.len() >= n && (scales.len() == 1 || scales.len() == rows), "Rescale: inconsistent inputs");
+        ensure!(
+            ws.len() >= n && (scales.len() == 1 || scales.len() == rows),
+            "Rescale: inconsistent inputs"
+        );
         ensure!(bias.is_none_or(|b| b.len() == n), "Rescale: bias length");
         let mut y = Tensor::zero::<f32>(&shape)?;
         {
@@ -341,7 +400,11 @@ pub fn fuse_dynquant(model: &mut TypedModel) -> TractResult<usize> {
             continue;
         }
         // Per token when the scale keeps a non-trivial axis (shape [.., T, 1]).
-        let per_token = model.outlet_fact(amax.id.into())?.shape.iter().any(|d| !d.is_one());
+        let per_token = model
+            .outlet_fact(amax.id.into())?
+            .shape
+            .iter()
+            .any(|d| !d.is_one());
         let (x, xq_id, scale_id) = (abs.inputs[0], xq.id, scale.id);
         let mut patch = TypedModelPatch::default();
         let xw = patch.tap_model(model, x)?;
@@ -360,7 +423,11 @@ fn other_const(model: &TypedModel, node: &TypedNode, from: OutletId) -> Option<A
     if node.inputs.len() != 2 {
         return None;
     }
-    let other = if node.inputs[0] == from { node.inputs[1] } else { node.inputs[0] };
+    let other = if node.inputs[0] == from {
+        node.inputs[1]
+    } else {
+        node.inputs[0]
+    };
     let k = model.outlet_fact(other).ok()?.konst.clone()?;
     let len = k.len();
     Some(k.into_tensor().into_shape(&[len]).ok()?.into_arc_tensor())
@@ -382,17 +449,27 @@ pub fn fuse_rescale(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
     for p in int8_prefixes(model) {
         let t = |s: &str| format!("{p}.q.{s}");
-        let Some(accf) = find(model, &t("accf")).filter(|n| n.op.name() == "Cast") else { continue };
+        let Some(accf) = find(model, &t("accf")).filter(|n| n.op.name() == "Cast") else {
+            continue;
+        };
         let acc = accf.inputs[0];
-        let Some(yw) = single_succ(model, accf).filter(|n| n.name == t("yw")) else { continue };
-        let Some(ws) = other_const(model, yw, accf.id.into()) else { continue };
+        let Some(yw) = single_succ(model, accf).filter(|n| n.name == t("yw")) else {
+            continue;
+        };
+        let Some(ws) = other_const(model, yw, accf.id.into()) else {
+            continue;
+        };
         let mut last = yw;
         if let Some(sl) = single_succ(model, yw).filter(|n| n.name == t("slice")) {
             last = sl;
         }
-        let Some(y) = single_succ(model, last).filter(|n| n.name == t("y")) else { continue };
+        let Some(y) = single_succ(model, last).filter(|n| n.name == t("y")) else {
+            continue;
+        };
         // The activation scale: the other input of the last Mul, a DynQuant's second output.
-        let Some(&scale) = y.inputs.iter().find(|i| i.node != last.id) else { continue };
+        let Some(&scale) = y.inputs.iter().find(|i| i.node != last.id) else {
+            continue;
+        };
         if scale.slot != 1 || !model.node(scale.node).op_is::<DynQuant>() {
             continue;
         }
@@ -450,7 +527,9 @@ mod tests {
     /// The rounding trick is round-half-to-even on the values quantisation produces.
     #[test]
     fn round_magic_is_half_to_even() {
-        for v in [0.5f32, 1.5, 2.5, -0.5, -1.5, -2.5, 126.5, -126.5, 3.4999998, 0.49999997, 127.0] {
+        for v in [
+            0.5f32, 1.5, 2.5, -0.5, -1.5, -2.5, 126.5, -126.5, 3.4999998, 0.49999997, 127.0,
+        ] {
             assert_eq!((v + ROUND_MAGIC) - ROUND_MAGIC, v.round_ties_even(), "{v}");
         }
     }
@@ -483,7 +562,10 @@ mod tests {
             }
             // Rescale with padding columns and with/without bias.
             let np = k + 3;
-            let acc: Vec<i32> = noise(rows * np, 7).iter().map(|v| (v * 5000.0) as i32).collect();
+            let acc: Vec<i32> = noise(rows * np, 7)
+                .iter()
+                .map(|v| (v * 5000.0) as i32)
+                .collect();
             let ws = noise(np, 9);
             let b = noise(k, 11);
             for scales in [noise(rows, 13), vec![0.01]] {
@@ -493,7 +575,11 @@ mod tests {
                     rescale_rows(&acc, np, &ws, &scales, bias, &mut y2, k);
                     assert_eq!(y1, y2);
                     // Hand-check one element against the formula.
-                    let s = if scales.len() > 1 { scales[rows - 1] } else { scales[0] };
+                    let s = if scales.len() > 1 {
+                        scales[rows - 1]
+                    } else {
+                        scales[0]
+                    };
                     let i = (rows - 1) * np + k - 1;
                     let want = ((acc[i] as f32) * ws[k - 1]) * s + bias.map_or(0.0, |b| b[k - 1]);
                     assert_eq!(y1[(rows - 1) * k + k - 1], want);

@@ -1,0 +1,170 @@
+//! The quantizer on the committed bundle: each variant opens, loads and stays close to fp32
+//! on a real frame pair of the bundled clip; the int8 plan keeps no per-run work over weights
+//! and uses int8 kernels; the fused int8 ops agree with tract running the standard-ONNX graph.
+
+use std::path::{Path, PathBuf};
+
+use pointst3r::runtime::{optimize, Bundle, Network, PairOutputs};
+use pointst3r_quantize::{quantize_bundle, BundleOptions, Precision};
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::konst::Const;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
+}
+
+fn clip_frame(i: usize) -> image::RgbImage {
+    image::open(root().join(format!("assets/clip/{i:05}.jpg")))
+        .unwrap()
+        .to_rgb8()
+}
+
+fn pair(net: &Network) -> PairOutputs {
+    let (w, h) = net.input_size();
+    let r =
+        |i| image::imageops::resize(&clip_frame(i), w, h, image::imageops::FilterType::Triangle);
+    let a = net.encode(&r(0)).unwrap();
+    let b = net.encode(&r(8)).unwrap();
+    net.decode(&a, &b).unwrap()
+}
+
+/// Mean and minimum cosine between per-pixel descriptors.
+fn cosines(a: &[f32], b: &[f32], c: usize) -> (f64, f64) {
+    let mut sum = 0.0;
+    let mut min = f64::MAX;
+    let n = a.len() / c;
+    for (x, y) in a.chunks_exact(c).zip(b.chunks_exact(c)) {
+        let dot: f64 = x
+            .iter()
+            .zip(y)
+            .map(|(p, q)| (*p as f64) * (*q as f64))
+            .sum();
+        let nx: f64 = x.iter().map(|p| (*p as f64).powi(2)).sum::<f64>().sqrt();
+        let ny: f64 = y.iter().map(|p| (*p as f64).powi(2)).sum::<f64>().sqrt();
+        let cos = dot / (nx * ny).max(1e-12);
+        sum += cos;
+        min = min.min(cos);
+    }
+    (sum / n as f64, min)
+}
+
+fn quantized(to: Precision, dir: &Path) -> Bundle {
+    let opts = BundleOptions {
+        precision: to,
+        keep_float: vec![],
+        per_token: true,
+        name: None,
+    };
+    let out = dir.join(to.as_str());
+    let r = quantize_bundle(&root().join("models/pointst3r-small"), &out, &opts).unwrap();
+    eprintln!("{}: {} -> {} bytes", to.as_str(), r.bytes_in, r.bytes_out);
+    let ratio = r.bytes_in as f64 / r.bytes_out as f64;
+    match to {
+        Precision::Fp16 => assert!(ratio > 1.95, "fp16 only {ratio:.2}x smaller"),
+        _ => assert!(ratio > 3.5, "{} only {ratio:.2}x smaller", to.as_str()),
+    }
+    // Nothing is overwritten: a second run into the same folder is refused.
+    assert!(quantize_bundle(&root().join("models/pointst3r-small"), &out, &opts).is_err());
+    Bundle::open(&out).unwrap()
+}
+
+#[test]
+fn variants_stay_close_to_fp32() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fp32 =
+        Network::load(&Bundle::open(root().join("models/pointst3r-small")).unwrap()).unwrap();
+    let base = pair(&fp32);
+    let c = fp32.desc_dim();
+    for (to, min_mean) in [
+        (Precision::Fp16, 0.99999),
+        (Precision::Int8Weights, 0.9999),
+        (Precision::Int8, 0.9995),
+    ] {
+        let b = quantized(to, tmp.path());
+        assert_eq!(b.manifest().precision, to.as_str());
+        let net = Network::load(&b).unwrap();
+        let out = pair(&net);
+        let (m1, n1) = cosines(base.desc1(), out.desc1(), c);
+        let (m2, n2) = cosines(base.desc2(), out.desc2(), c);
+        let vis = base
+            .vis1()
+            .unwrap()
+            .iter()
+            .zip(out.vis1().unwrap())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        eprintln!(
+            "{}: desc cosine to fp32 mean {m1:.5}/{m2:.5}, min {n1:.4}/{n2:.4}; vis1 max diff {vis:.4}",
+            to.as_str()
+        );
+        assert!(m1 > min_mean && m2 > min_mean, "{}: {m1} {m2}", to.as_str());
+    }
+}
+
+/// tract's plain loading of a graph (no passes of ours).
+fn plain_plan(path: &Path, shapes: &[Vec<usize>]) -> std::sync::Arc<TypedSimplePlan> {
+    let mut m = tract_onnx::onnx().model_for_path(path).unwrap();
+    for (i, s) in shapes.iter().enumerate() {
+        m = m.with_input_fact(i, f32::fact(s.clone()).into()).unwrap();
+    }
+    m.into_optimized().unwrap().into_runnable().unwrap()
+}
+
+#[test]
+fn int8_plan_has_no_weight_work_and_matches_the_standard_graph() {
+    let tmp = tempfile::tempdir().unwrap();
+    let b = quantized(Precision::Int8, tmp.path());
+    let path = b.dir().join("encoder.onnx");
+    let shape = vec![1usize, 3, 192, 256];
+    let mut m = tract_onnx::onnx().model_for_path(&path).unwrap();
+    m = m
+        .with_input_fact(0, f32::fact(shape.clone()).into())
+        .unwrap();
+    let ours = optimize::optimize(m).unwrap();
+    // No node but constants computes from constants only: nothing runs over weights per call.
+    for n in &ours.nodes {
+        if n.op_is::<Const>() || n.inputs.is_empty() {
+            continue;
+        }
+        let all_const = n
+            .inputs
+            .iter()
+            .all(|i| ours.outlet_fact(*i).unwrap().konst.is_some());
+        assert!(!all_const, "per-run work over constants left: {n}");
+        let op = n.op.name();
+        assert!(
+            !(op.contains("Dequantize") || op.starts_with("Reduce<Sum")),
+            "weight-side op left in the plan: {n}"
+        );
+    }
+    let int8_mm = ours
+        .nodes
+        .iter()
+        .filter(|n| n.op.name() == "OptMatMul" && format!("{:?}", n.op).contains("I32"))
+        .count();
+    assert!(int8_mm >= 24, "only {int8_mm} int8 matmuls in the plan");
+    assert!(ours
+        .nodes
+        .iter()
+        .any(|n| n.op.name() == "pointst3r.DynQuant"));
+    assert!(ours
+        .nodes
+        .iter()
+        .any(|n| n.op.name() == "pointst3r.Rescale"));
+
+    // Our fused plan against tract running the standard ops on the same noise image.
+    let ours = ours.into_runnable().unwrap();
+    let plain = plain_plan(&path, &[shape.clone()]);
+    let n: usize = shape.iter().product();
+    let x: Vec<f32> = (0..n)
+        .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
+        .collect();
+    let x = tract_ndarray::ArrayD::from_shape_vec(shape, x).unwrap();
+    let a = ours.run(tvec!(Tensor::from(x.clone()).into())).unwrap();
+    let p = plain.run(tvec!(Tensor::from(x).into())).unwrap();
+    let a = a[0].to_plain_array_view::<f32>().unwrap();
+    let p = p[0].to_plain_array_view::<f32>().unwrap();
+    let (mean, min) = cosines(a.as_slice().unwrap(), p.as_slice().unwrap(), 256);
+    eprintln!("encoder tokens, fused vs standard ops: cosine mean {mean:.6}, min {min:.5}");
+    assert!(mean > 0.999 && min > 0.99, "mean {mean}, min {min}");
+}
