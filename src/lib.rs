@@ -11,6 +11,7 @@ pub mod matcher;
 pub mod metrics;
 pub mod npz;
 pub mod pickle;
+pub mod report;
 pub mod runtime;
 pub mod synth;
 pub mod track_io;

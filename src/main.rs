@@ -40,6 +40,46 @@ enum Command {
     Quantize(QuantizeArgs),
     /// The CPU's features, the kernels tract chose for a bundle and its precision per layer.
     Info(InfoArgs),
+    /// Bundles side by side on a dataset: bytes, peak RSS, load time, ms per frame, scores and
+    /// fidelity to the fp32 bundle, as markdown, JSON and an accuracy-vs-latency SVG.
+    Report(ReportArgs),
+    /// One bundle of `report`, in its own process (for its own peak RSS).
+    #[command(hide = true)]
+    ReportWorker(ReportWorkerArgs),
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// Dataset to score on.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Model bundles, comma-separated; the first fp32 one is the fidelity reference.
+    #[arg(long, value_delimiter = ',', required = true)]
+    models: Vec<PathBuf>,
+    /// Output folder (report.md, report.json, report.svg, and the predictions under work/).
+    #[arg(long, default_value = "report")]
+    out: PathBuf,
+    /// Pairs in flight while scoring (default: the number of cores); latency is always timed
+    /// on one thread.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Replace an earlier report in --out.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args)]
+struct ReportWorkerArgs {
+    #[arg(long)]
+    dataset: PathBuf,
+    #[arg(long)]
+    model: PathBuf,
+    #[arg(long)]
+    predictions: PathBuf,
+    #[arg(long)]
+    json: PathBuf,
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
 }
 
 #[derive(Args)]
@@ -260,6 +300,8 @@ fn main() -> ExitCode {
         Command::Track(a) => cmd_track(a),
         Command::Quantize(a) => cmd_quantize(a),
         Command::Info(a) => cmd_info(a),
+        Command::Report(a) => cmd_report(a),
+        Command::ReportWorker(a) => cmd_report_worker(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -908,5 +950,121 @@ fn cmd_info(a: InfoArgs) -> Result<()> {
     if let Some(w) = cpu.warning_for(&m.precision) {
         println!("\n{w}");
     }
+    Ok(())
+}
+
+fn cmd_report_worker(a: ReportWorkerArgs) -> Result<()> {
+    let row =
+        pointst3r::report::run_worker(&a.dataset, &a.model, &a.predictions, a.threads, &mut |m| {
+            eprintln!("  {}: {m}", a.model.display())
+        })?;
+    std::fs::write(&a.json, serde_json::to_string_pretty(&row)?)
+        .with_context(|| format!("writing {}", a.json.display()))?;
+    Ok(())
+}
+
+fn cmd_report(a: ReportArgs) -> Result<()> {
+    use pointst3r::report::{self, BundleRow, Fidelity};
+    let outputs = ["report.md", "report.json", "report.svg"].map(|f| a.out.join(f));
+    for o in &outputs {
+        if o.exists() && !a.force {
+            bail!(
+                "{} exists (give --force to replace the report)",
+                o.display()
+            );
+        }
+    }
+    let work = a.out.join("work");
+    if work.exists() {
+        if !a.force {
+            bail!(
+                "{} exists (give --force to replace the report)",
+                work.display()
+            );
+        }
+        std::fs::remove_dir_all(&work).with_context(|| format!("clearing {}", work.display()))?;
+    }
+    std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
+    for m in &a.models {
+        Bundle::open(m).with_context(|| format!("opening model bundle {}", m.display()))?;
+    }
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let exe = std::env::current_exe().context("locating the pointst3r executable")?;
+    let pb = bar(a.models.len() as u64, "bundles");
+    let mut rows: Vec<BundleRow> = Vec::new();
+    for (i, m) in a.models.iter().enumerate() {
+        pb.set_message(m.display().to_string());
+        let json = work.join(format!("{i}.json"));
+        let preds = work.join(format!("{i}.npz"));
+        let status = std::process::Command::new(&exe)
+            .arg("report-worker")
+            .arg("--dataset")
+            .arg(&a.dataset)
+            .arg("--model")
+            .arg(m)
+            .arg("--predictions")
+            .arg(&preds)
+            .arg("--json")
+            .arg(&json)
+            .arg("--threads")
+            .arg(threads.to_string())
+            .status()
+            .with_context(|| format!("running the report worker for {}", m.display()))?;
+        if !status.success() {
+            bail!("measuring {} failed ({status})", m.display());
+        }
+        let text = std::fs::read_to_string(&json)
+            .with_context(|| format!("reading {}", json.display()))?;
+        rows.push(
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", json.display()))?,
+        );
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let ref_ix = rows.iter().position(|r| r.precision == "fp32").unwrap_or(0);
+    let reference = rows[ref_ix].clone();
+    let ref_net = Network::load(&Bundle::open(&reference.bundle)?)?;
+    for (i, row) in rows.iter_mut().enumerate() {
+        if i == ref_ix {
+            continue;
+        }
+        let (w1, w2, occ) =
+            report::track_agreement(&a.dataset, &reference.predictions, &row.predictions)?;
+        let net = Network::load(&Bundle::open(&row.bundle)?)?;
+        let cos = report::descriptor_cosine(&a.dataset, &ref_net, &net)?;
+        row.fidelity = Some(Fidelity {
+            reference: reference.name.clone(),
+            within_1px: w1,
+            within_2px: w2,
+            occlusion_agreement: occ,
+            desc_cosine: cos,
+        });
+    }
+    let cpu = format!(
+        "{} ({})",
+        cpu_name(),
+        pointst3r::runtime::cpu::CpuFeatures::detect().summary()
+    );
+    let md = report::markdown(&rows, &a.dataset, &cpu);
+    let svg = report::svg_plot(
+        &rows,
+        &format!("delta_avg vs latency on {}", a.dataset.display()),
+    );
+    let json = serde_json::json!({"dataset": a.dataset, "cpu": cpu, "reference": reference.name, "bundles": rows});
+    std::fs::write(&outputs[0], &md)
+        .with_context(|| format!("writing {}", outputs[0].display()))?;
+    std::fs::write(&outputs[1], serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", outputs[1].display()))?;
+    std::fs::write(&outputs[2], svg)
+        .with_context(|| format!("writing {}", outputs[2].display()))?;
+    print!("{md}");
+    eprintln!(
+        "wrote {}, {}, {}",
+        outputs[0].display(),
+        outputs[1].display(),
+        outputs[2].display()
+    );
     Ok(())
 }
