@@ -58,3 +58,15 @@ impl Error {
         }
     }
 }
+
+impl From<pointst3r_quantize::Error> for Error {
+    fn from(e: pointst3r_quantize::Error) -> Self {
+        use pointst3r_quantize::Error as Q;
+        match e {
+            Q::Io { path, source } => Error::Io { path, source },
+            Q::Field { path, field, msg } => Error::Field { path, field, msg },
+            Q::Format { path, msg } => Error::Format { path, msg },
+            Q::Invalid(m) => Error::Invalid(m),
+        }
+    }
+}

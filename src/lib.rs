@@ -3,6 +3,7 @@
 //! This crate holds the dataset readers ([`data`]), the TAP-Vid metrics ([`metrics`]), the
 //! synthetic benchmark generator ([`synth`]), evaluation ([`eval`]) and pictures ([`viz`]).
 
+pub mod calibrate;
 pub mod data;
 pub mod error;
 pub mod eval;

@@ -52,7 +52,9 @@ fn quantized(to: Precision, dir: &Path) -> Bundle {
     let opts = BundleOptions {
         precision: to,
         keep_float: vec![],
+        keep_exact: false,
         per_token: true,
+        calibration: None,
         name: None,
     };
     let out = dir.join(to.as_str());

@@ -14,7 +14,12 @@ use crate::{Error, Precision, Result};
 pub struct BundleOptions {
     pub precision: Precision,
     pub keep_float: Vec<String>,
+    /// Match `keep_float` against whole node names instead of substrings.
+    pub keep_exact: bool,
     pub per_token: bool,
+    /// Calibration results to record (`quantization.calibration` in model.json) and a
+    /// markdown section for the model card.
+    pub calibration: Option<(serde_json::Value, String)>,
     /// The new bundle's name (default: the source's with its precision suffix replaced).
     pub name: Option<String>,
 }
@@ -77,6 +82,7 @@ pub fn quantize_bundle(src: &Path, out: &Path, opts: &BundleOptions) -> Result<B
     let gopts = GraphOptions {
         precision: opts.precision,
         keep_float: opts.keep_float.clone(),
+        keep_exact: opts.keep_exact,
         per_token: opts.per_token,
     };
     let mut files = serde_json::Map::new();
@@ -143,6 +149,9 @@ pub fn quantize_bundle(src: &Path, out: &Path, opts: &BundleOptions) -> Result<B
         "keep_float": opts.keep_float,
         "layers": layer_json,
     });
+    if let Some((c, _)) = &opts.calibration {
+        manifest["quantization"]["calibration"] = c.clone();
+    }
     let text = serde_json::to_string_pretty(&manifest).expect("serialisable") + "\n";
     write_new(&out.join("model.json"), text.as_bytes())?;
     let bundle = BundleReport {
@@ -197,5 +206,9 @@ fn model_card(r: &BundleReport, opts: &BundleOptions, src: &str) -> String {
         );
     }
     s += "\nPer-layer precision: `quantization.layers` in `model.json`; `pointst3r info --model <this folder>`.\n";
+    if let Some((_, md)) = &opts.calibration {
+        s += "\n";
+        s += md;
+    }
     s
 }

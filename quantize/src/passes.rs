@@ -24,6 +24,8 @@ pub struct GraphOptions {
     pub precision: Precision,
     /// Nodes whose name contains one of these stay f32 (weights and compute).
     pub keep_float: Vec<String>,
+    /// Match `keep_float` against whole node names instead of substrings.
+    pub keep_exact: bool,
     /// Dynamic activation scales per token (row) instead of per tensor.
     pub per_token: bool,
 }
@@ -99,7 +101,11 @@ pub fn quantize_model(model: &mut ModelProto, opts: &GraphOptions) -> Result<Vec
 }
 
 fn keep(opts: &GraphOptions, node: &str) -> bool {
-    opts.keep_float.iter().any(|k| node.contains(k.as_str()))
+    if opts.keep_exact {
+        opts.keep_float.iter().any(|k| node == k)
+    } else {
+        opts.keep_float.iter().any(|k| node.contains(k.as_str()))
+    }
 }
 
 fn attr_int(name: &str, v: i64) -> AttributeProto {
