@@ -26,7 +26,10 @@ pub struct LayerSensitivity {
 pub fn calibration_pairs(dataset: &Path, pairs: usize) -> Result<Vec<(RgbImage, RgbImage)>> {
     let ds = data::open(dataset, Format::Auto)?;
     if ds.is_empty() {
-        return Err(Error::format(dataset, "the calibration dataset has no videos"));
+        return Err(Error::format(
+            dataset,
+            "the calibration dataset has no videos",
+        ));
     }
     let mut out = Vec::new();
     for k in 0..pairs {
@@ -34,7 +37,10 @@ pub fn calibration_pairs(dataset: &Path, pairs: usize) -> Result<Vec<(RgbImage, 
         let t = v.num_frames();
         let round = k / ds.len();
         let target = (t - 1) * (round % 4 + 1) / 4;
-        out.push((v.frames.get(0, ds.path())?, v.frames.get(target.max(1).min(t - 1), ds.path())?));
+        out.push((
+            v.frames.get(0, ds.path())?,
+            v.frames.get(target.max(1).min(t - 1), ds.path())?,
+        ));
     }
     Ok(out)
 }
@@ -60,7 +66,8 @@ fn plan(proto: &tract_onnx::pb::ModelProto, shapes: &[Vec<usize>]) -> Result<Pla
 }
 
 fn run(p: &Plan, inputs: TVec<TValue>) -> Result<TVec<TValue>> {
-    p.run(inputs).map_err(|e| tract_err("running a calibration graph", e))
+    p.run(inputs)
+        .map_err(|e| tract_err("running a calibration graph", e))
 }
 
 fn f32s(v: &TValue) -> Result<Vec<f32>> {
@@ -75,7 +82,11 @@ fn mean_cosine(a: &[f32], b: &[f32], c: usize) -> (f64, usize) {
     let mut sum = 0.0;
     let mut n = 0;
     for (x, y) in a.chunks_exact(c).zip(b.chunks_exact(c)) {
-        let dot: f64 = x.iter().zip(y).map(|(p, q)| f64::from(*p) * f64::from(*q)).sum();
+        let dot: f64 = x
+            .iter()
+            .zip(y)
+            .map(|(p, q)| f64::from(*p) * f64::from(*q))
+            .sum();
         let nx: f64 = x.iter().map(|p| f64::from(*p).powi(2)).sum::<f64>().sqrt();
         let ny: f64 = y.iter().map(|p| f64::from(*p).powi(2)).sum::<f64>().sqrt();
         sum += dot / (nx * ny).max(1e-12);
@@ -86,19 +97,21 @@ fn mean_cosine(a: &[f32], b: &[f32], c: usize) -> (f64, usize) {
 
 /// Per-layer int8 sensitivity of `bundle` (an fp32 bundle) on `pairs`: for every layer the
 /// int8 quantizer would compute in int8, the graph with only that layer in int8 runs on the
-/// pairs and its descriptors are compared with fp32's. Sorted most sensitive first.
+/// pairs and its descriptors are compared with fp32's. Sorted most sensitive first. `limit`
+/// (when not 0) measures only the first that many layers of each graph.
 pub fn layer_sensitivity(
     bundle: &Bundle,
     pairs: &[(RgbImage, RgbImage)],
     per_token: bool,
+    limit: usize,
     progress: &mut dyn FnMut(usize, usize, &str),
 ) -> Result<Vec<LayerSensitivity>> {
     let net = Network::load(bundle)?;
     let m = bundle.manifest();
     let spec = |g: &str| {
-        m.graphs
-            .get(g)
-            .ok_or_else(|| Error::field(bundle.manifest_path(), "graphs", format!("no `{g}` graph")))
+        m.graphs.get(g).ok_or_else(|| {
+            Error::field(bundle.manifest_path(), "graphs", format!("no `{g}` graph"))
+        })
     };
     let (es, ds) = (spec("encoder")?, spec("decoder")?);
     let eshape = vec![es.inputs[0].shape.clone()];
@@ -113,12 +126,22 @@ pub fn layer_sensitivity(
     let (enc32, dec32) = (plan(&eproto, &eshape)?, plan(&dproto, &dshapes)?);
     let images: Vec<(TValue, TValue)> = pairs
         .iter()
-        .map(|(a, b)| (net.preprocess(a).into_tvalue(), net.preprocess(b).into_tvalue()))
+        .map(|(a, b)| {
+            (
+                net.preprocess(a).into_tvalue(),
+                net.preprocess(b).into_tvalue(),
+            )
+        })
         .collect();
     let encode = |p: &Plan| -> Result<Vec<(TValue, TValue)>> {
         images
             .iter()
-            .map(|(a, b)| Ok((run(p, tvec!(a.clone()))?.remove(0), run(p, tvec!(b.clone()))?.remove(0))))
+            .map(|(a, b)| {
+                Ok((
+                    run(p, tvec!(a.clone()))?.remove(0),
+                    run(p, tvec!(b.clone()))?.remove(0),
+                ))
+            })
             .collect()
     };
     let decode = |p: &Plan, toks: &[(TValue, TValue)]| -> Result<Vec<(Vec<f32>, Vec<f32>)>> {
@@ -157,17 +180,25 @@ pub fn layer_sensitivity(
             .map(|l| l.node)
             .collect())
     };
-    let (elayers, dlayers) = (int8_layers(&eproto)?, int8_layers(&dproto)?);
+    let (mut elayers, mut dlayers) = (int8_layers(&eproto)?, int8_layers(&dproto)?);
+    if limit > 0 {
+        elayers.truncate(limit);
+        dlayers.truncate(limit);
+    }
     let total = elayers.len() + dlayers.len();
     let mut out = Vec::new();
     let mut done = 0;
-    for (graph, proto, layers) in [("encoder", &eproto, &elayers), ("decoder", &dproto, &dlayers)] {
+    for (graph, proto, layers) in [
+        ("encoder", &eproto, &elayers),
+        ("decoder", &dproto, &dlayers),
+    ] {
+        let all = int8_layers(proto)?;
         for node in layers.iter() {
             progress(done, total, node);
             let mut p = proto.clone();
             let opts = GraphOptions {
                 precision: Precision::Int8,
-                keep_float: layers.iter().filter(|l| *l != node).cloned().collect(),
+                keep_float: all.iter().filter(|l| *l != node).cloned().collect(),
                 keep_exact: true,
                 per_token,
             };

@@ -831,8 +831,15 @@ fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
             bail!("--budget {b} must be a finite, non-negative delta_avg (x100)");
         }
     }
-    if a.out.exists() && std::fs::read_dir(&a.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
-        bail!("{}: exists and is not empty; the quantizer never overwrites (choose a new --out)", a.out.display());
+    if a.out.exists()
+        && std::fs::read_dir(&a.out)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(true)
+    {
+        bail!(
+            "{}: exists and is not empty; the quantizer never overwrites (choose a new --out)",
+            a.out.display()
+        );
     }
     let mut opts = BundleOptions {
         precision,
@@ -849,11 +856,17 @@ fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
         let pairs = pointst3r::calibrate::calibration_pairs(ds, a.calib_pairs.max(1))
             .with_context(|| format!("calibration pairs from {}", ds.display()))?;
         let pb = bar(0, "sensitivity");
-        let sens = pointst3r::calibrate::layer_sensitivity(&src, &pairs, opts.per_token, &mut |i, n, node| {
-            pb.set_length(n as u64);
-            pb.set_position(i as u64);
-            pb.set_message(node.to_string());
-        })?;
+        let sens = pointst3r::calibrate::layer_sensitivity(
+            &src,
+            &pairs,
+            opts.per_token,
+            0,
+            &mut |i, n, node| {
+                pb.set_length(n as u64);
+                pb.set_position(i as u64);
+                pb.set_message(node.to_string());
+            },
+        )?;
         pb.finish_and_clear();
         let mut md = format!(
             "## Calibration\n\nPer-layer sensitivity on {} frame pairs of `{}`: mean descriptor cosine with fp32 when only that layer is int8 (most sensitive first).\n\n| graph | layer | cosine | 1 - cosine |\n|---|---|---|---|\n",
@@ -861,7 +874,13 @@ fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
             ds.display()
         );
         for l in sens.iter().take(10) {
-            md += &format!("| {} | `{}` | {:.7} | {:.2e} |\n", l.graph, l.node, l.cosine, 1.0 - l.cosine);
+            md += &format!(
+                "| {} | `{}` | {:.7} | {:.2e} |\n",
+                l.graph,
+                l.node,
+                l.cosine,
+                1.0 - l.cosine
+            );
         }
         let mut chosen: Vec<String> = Vec::new();
         let mut trials = Vec::new();
@@ -883,13 +902,24 @@ fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
             let tmp = a.out.with_extension("calibrating");
             let mut k = 0usize;
             loop {
-                let keep: Vec<String> = user.iter().cloned().chain(sens.iter().take(k).map(|l| l.node.clone())).collect();
+                let keep: Vec<String> = user
+                    .iter()
+                    .cloned()
+                    .chain(sens.iter().take(k).map(|l| l.node.clone()))
+                    .collect();
                 let _ = std::fs::remove_dir_all(&tmp);
-                let o = BundleOptions { keep_float: keep.clone(), keep_exact: true, ..opts.clone() };
+                let o = BundleOptions {
+                    keep_float: keep.clone(),
+                    keep_exact: true,
+                    ..opts.clone()
+                };
                 quantize_bundle(&a.model, &tmp, &o)?;
                 let d = score(&tmp)?;
-                std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
-                eprintln!("budget: {k} most sensitive layers in float: delta_avg {d:.2} (fp32 {base:.2})");
+                std::fs::remove_dir_all(&tmp)
+                    .with_context(|| format!("removing {}", tmp.display()))?;
+                eprintln!(
+                    "budget: {k} most sensitive layers in float: delta_avg {d:.2} (fp32 {base:.2})"
+                );
                 trials.push(serde_json::json!({"float_layers": k, "delta_avg": d}));
                 if base - d <= budget || k >= sens.len() {
                     chosen = keep;

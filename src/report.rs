@@ -434,7 +434,7 @@ mod tests {
         let md = markdown(&rows, Path::new("data/val"), "test CPU");
         assert_eq!(
             md.lines()
-                .filter(|l| l.starts_with("| a") || l.starts_with("| b"))
+                .filter(|l| l.starts_with("| a<fp32> |") || l.starts_with("| b |"))
                 .count(),
             2
         );

@@ -156,7 +156,7 @@ fn int8_plan_has_no_weight_work_and_matches_the_standard_graph() {
 
     // Our fused plan against tract running the standard ops on the same noise image.
     let ours = ours.into_runnable().unwrap();
-    let plain = plain_plan(&path, &[shape.clone()]);
+    let plain = plain_plan(&path, std::slice::from_ref(&shape));
     let n: usize = shape.iter().product();
     let x: Vec<f32> = (0..n)
         .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
@@ -169,4 +169,24 @@ fn int8_plan_has_no_weight_work_and_matches_the_standard_graph() {
     let (mean, min) = cosines(a.as_slice().unwrap(), p.as_slice().unwrap(), 256);
     eprintln!("encoder tokens, fused vs standard ops: cosine mean {mean:.6}, min {min:.5}");
     assert!(mean > 0.999 && min > 0.99, "mean {mean}, min {min}");
+}
+
+/// Calibration on a real pair of the bundled clip: the first layers of each graph, each alone
+/// in int8, move the descriptors a little and never to nothing; sorted most sensitive first.
+#[test]
+fn layer_sensitivity_on_a_real_pair() {
+    let b = Bundle::open(root().join("models/pointst3r-small")).unwrap();
+    let pairs = vec![(clip_frame(0), clip_frame(8))];
+    let mut calls = 0;
+    let s = pointst3r::calibrate::layer_sensitivity(&b, &pairs, true, 2, &mut |_, _, _| calls += 1)
+        .unwrap();
+    assert_eq!(s.len(), 4, "{s:?}");
+    assert!(calls >= 4);
+    assert!(s.iter().any(|l| l.graph == "encoder") && s.iter().any(|l| l.graph == "decoder"));
+    for w in s.windows(2) {
+        assert!(w[0].cosine <= w[1].cosine, "sorted: {s:?}");
+    }
+    for l in &s {
+        assert!(l.cosine > 0.999 && l.cosine <= 1.0 + 1e-9, "{l:?}");
+    }
 }

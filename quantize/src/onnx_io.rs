@@ -160,7 +160,7 @@ pub fn write_new(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// The f32 values of a FLOAT initialiser (after [`load`]).
 pub fn f32_values(t: &TensorProto) -> Option<Vec<f32>> {
-    if t.data_type != DataType::Float as i32 || t.raw_data.len() % 4 != 0 {
+    if t.data_type != DataType::Float as i32 || !t.raw_data.len().is_multiple_of(4) {
         return None;
     }
     let v: Vec<f32> = t

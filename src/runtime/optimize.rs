@@ -114,7 +114,7 @@ mod tests {
         let w = m.add_const("w", tensor1(&w))?;
         let wf = m.wire_node("cast", cast(f32::datum_type()), &[w])?[0];
         let y = m.wire_node("add", math::add(), &[x, wf])?[0];
-        m.set_output_outlets(&[y])?;
+        m.select_output_outlets(&[y])?;
         let folded = fold_constants(&mut m)?;
         assert_eq!(folded, 1);
         assert!(m.nodes.iter().all(|n| n.op.name() != "Cast"), "{m}");
