@@ -78,7 +78,9 @@ fn f32s(v: &TValue) -> Result<Vec<f32>> {
         .collect())
 }
 
-fn mean_cosine(a: &[f32], b: &[f32], c: usize) -> (f64, usize) {
+/// Sum and count of the cosines between corresponding `c`-dimensional descriptors of `a` and
+/// `b` (flat `[pixels, c]`).
+pub fn cosine_sum(a: &[f32], b: &[f32], c: usize) -> (f64, usize) {
     let mut sum = 0.0;
     let mut n = 0;
     for (x, y) in a.chunks_exact(c).zip(b.chunks_exact(c)) {
@@ -158,7 +160,7 @@ pub fn layer_sensitivity(
         let (mut s, mut n) = (0.0, 0);
         for ((a1, a2), (b1, b2)) in d.iter().zip(&ref_desc) {
             for (x, y) in [(a1, b1), (a2, b2)] {
-                let (ss, nn) = mean_cosine(x, y, c);
+                let (ss, nn) = cosine_sum(x, y, c);
                 s += ss;
                 n += nn;
             }
@@ -228,9 +230,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn mean_cosine_hand_case() {
+    fn cosine_sum_hand_case() {
         // Two 2-d descriptors: identical (cos 1) and orthogonal (cos 0).
-        let (s, n) = mean_cosine(&[1.0, 0.0, 0.0, 2.0], &[3.0, 0.0, 1.0, 0.0], 2);
+        let (s, n) = cosine_sum(&[1.0, 0.0, 0.0, 2.0], &[3.0, 0.0, 1.0, 0.0], 2);
         assert_eq!(n, 2);
         assert!((s - 1.0).abs() < 1e-12);
     }

@@ -900,6 +900,12 @@ fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
             };
             let base = score(&a.model)?;
             let tmp = a.out.with_extension("calibrating");
+            if tmp.exists() {
+                bail!(
+                    "{} exists: it is where --budget writes its trial bundles; move it away",
+                    tmp.display()
+                );
+            }
             let mut k = 0usize;
             loop {
                 let keep: Vec<String> = user
@@ -907,7 +913,6 @@ fn cmd_quantize(a: QuantizeArgs) -> Result<()> {
                     .cloned()
                     .chain(sens.iter().take(k).map(|l| l.node.clone()))
                     .collect();
-                let _ = std::fs::remove_dir_all(&tmp);
                 let o = BundleOptions {
                     keep_float: keep.clone(),
                     keep_exact: true,

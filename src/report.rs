@@ -262,17 +262,9 @@ pub fn descriptor_cosine(dataset: &Path, a: &Network, b: &Network) -> Result<f64
             b.decode(&tb0, &b.encode(&img)?)?,
         );
         for (da, db) in [(oa.desc1(), ob.desc1()), (oa.desc2(), ob.desc2())] {
-            for (x, y) in da.chunks_exact(c).zip(db.chunks_exact(c)) {
-                let dot: f64 = x
-                    .iter()
-                    .zip(y)
-                    .map(|(p, q)| f64::from(*p) * f64::from(*q))
-                    .sum();
-                let nx: f64 = x.iter().map(|p| f64::from(*p).powi(2)).sum::<f64>().sqrt();
-                let ny: f64 = y.iter().map(|p| f64::from(*p).powi(2)).sum::<f64>().sqrt();
-                sum += dot / (nx * ny).max(1e-12);
-                n += 1;
-            }
+            let (s, k) = crate::calibrate::cosine_sum(da, db, c);
+            sum += s;
+            n += k;
         }
     }
     Ok(sum / n.max(1) as f64)
