@@ -190,3 +190,38 @@ fn layer_sensitivity_on_a_real_pair() {
         assert!(l.cosine > 0.999 && l.cosine <= 1.0 + 1e-9, "{l:?}");
     }
 }
+
+/// Bad requests are refused before anything is written: a source that is not fp32, an output
+/// folder that holds files.
+#[test]
+fn bad_requests_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let opts = BundleOptions {
+        precision: Precision::Int8,
+        keep_float: vec![],
+        keep_exact: false,
+        per_token: true,
+        calibration: None,
+        name: None,
+    };
+    let out = tmp.path().join("x");
+    let err = quantize_bundle(&root().join("models/pointst3r-small-int8"), &out, &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("model.json") && err.contains("precision"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("mine.txt"), "keep me").unwrap();
+    let err = quantize_bundle(&root().join("models/pointst3r-small"), &out, &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("never overwrites"), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(out.join("mine.txt")).unwrap(),
+        "keep me"
+    );
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 1);
+}
