@@ -19,7 +19,15 @@
 //!   per target frame), with `--threads` frames / pairs in flight; `per_frame_ms` =
 //!   `video_ms / (frames - 1)`;
 //! * `naive_per_frame_ms`: the naive schedule, both images of the pair encoded for every
-//!   pair, per target frame (encode query + encode target + decode + match), one thread.
+//!   pair, per target frame (encode query + encode target + decode + match), one thread;
+//! * `stream_per_frame_ms`: a streaming [`PointTracker`] that already holds the query frame
+//!   (its encoding cached) is given the target frames; their wall time divided by their count,
+//!   with `--threads` frames / pairs in flight: what one more target frame costs;
+//! * with `--three-d`, the pointmap graph too: `pointmap_ms` (one pair, one thread) and
+//!   `stream3d_per_frame_ms` (as `stream_per_frame_ms`, pointmaps included).
+//!
+//! `--stream-only` times the streaming rows and each graph once per target frame (no
+//! whole-video or naive schedule): the mode `benches/full_size.py` uses at 512x384.
 //!
 //! tract runs each graph on one thread in this build (tract-linalg's `multithread-mm` feature
 //! is off); `--threads` is the tracker's parallelism across frames and pairs.
@@ -32,7 +40,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use image::RgbImage;
-use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::runtime::{Bundle, LoadOptions, Network, PointTracker, Query, TrackerOptions};
 
 #[derive(Parser)]
 #[command(about = "Time the pointst3r runtime on a bundle (JSON on stdout)")]
@@ -55,6 +63,12 @@ struct Args {
     /// Skip the naive schedule.
     #[arg(long)]
     no_naive: bool,
+    /// Also load and time the pointmap graph (3D tracking).
+    #[arg(long)]
+    three_d: bool,
+    /// Only the streaming rows and one run of each graph per target frame.
+    #[arg(long)]
+    stream_only: bool,
 }
 
 /// The shared synthetic frame: a 32-bit integer hash per (frame, x, y, channel), low byte.
@@ -72,6 +86,19 @@ fn frame(f: u32, w: u32, h: u32) -> RgbImage {
         };
         image::Rgb([v(0), v(1), v(2)])
     })
+}
+
+/// Appends targets 1.. of `all` (network pixels, rounded) and their visibility.
+fn collect(all: &pointst3r::runtime::Tracks, tracks: &mut Vec<[i64; 2]>, visible: &mut Vec<bool>) {
+    for t in 1..all.num_frames() {
+        for q in 0..all.num_queries() {
+            let p = all.get(q, t);
+            let x = f64::from(p.x) - 0.5;
+            let y = f64::from(p.y) - 0.5;
+            tracks.push([x.round() as i64, y.round() as i64]);
+            visible.push(p.visible);
+        }
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -97,7 +124,12 @@ fn main() -> Result<()> {
     }
     let t0 = Instant::now();
     let bundle = Bundle::open(&a.model).with_context(|| format!("{}", a.model.display()))?;
-    let net = Arc::new(Network::load(&bundle)?);
+    let net = Arc::new(Network::load_with(
+        &bundle,
+        LoadOptions {
+            pointmap: a.three_d,
+        },
+    )?);
     let load_s = t0.elapsed().as_secs_f64();
     let name = bundle.manifest().name.clone();
     let (w, h) = net.input_size();
@@ -128,7 +160,55 @@ fn main() -> Result<()> {
         (vec![], vec![], vec![], vec![], vec![]);
     let mut tracks: Vec<[i64; 2]> = vec![];
     let mut visible: Vec<bool> = vec![];
+    let (mut stream, mut stream3d, mut pmap) = (vec![], vec![], vec![]);
+    let stream_opts = |three_d: bool| TrackerOptions {
+        three_d,
+        ..video_opts
+    };
     for r in 0..a.repeats {
+        // Streaming: the query frame first (untimed), then every target frame.
+        for three_d in [false, true] {
+            if three_d && !a.three_d {
+                continue;
+            }
+            let mut pt = PointTracker::new(net.clone(), size, &queries, stream_opts(three_d))?;
+            pt.push_frame(&frames[0])?;
+            let ts = Instant::now();
+            pt.push_frames(&frames[1..])?;
+            let per = ms(ts) / (a.frames - 1) as f64;
+            if three_d {
+                stream3d.push(per);
+            } else {
+                stream.push(per);
+                if r == 0 && a.stream_only {
+                    let all = pt.tracks()?;
+                    collect(&all, &mut tracks, &mut visible);
+                }
+            }
+            eprintln!(
+                "repeat {}/{}: streaming{} {per:.1} ms per target frame",
+                r + 1,
+                a.repeats,
+                if three_d { " (3D)" } else { "" }
+            );
+        }
+        if a.stream_only {
+            let tq = net.encode_in(&mut session, &frames[0])?;
+            for f in &frames[1..] {
+                let te = Instant::now();
+                let tt = net.encode_in(&mut session, f)?;
+                enc.push(ms(te));
+                let td = Instant::now();
+                let out = net.decode_in(&mut session, &tq, &tt)?;
+                dec.push(ms(td));
+                if a.three_d {
+                    let tp = Instant::now();
+                    net.pointmap_in(&mut session, &tq, &tt, &out)?;
+                    pmap.push(ms(tp));
+                }
+            }
+            continue;
+        }
         // The encode-once schedule over the whole video, as ModelTracker::track runs it.
         let tv = Instant::now();
         let mut pt = PointTracker::new(net.clone(), size, &queries, video_opts)?;
@@ -136,15 +216,7 @@ fn main() -> Result<()> {
         let all = pt.tracks()?;
         video.push(ms(tv));
         if r == 0 {
-            for t in 1..a.frames {
-                for q in 0..a.queries {
-                    let p = all.get(q, t);
-                    let x = f64::from(p.x) - 0.5;
-                    let y = f64::from(p.y) - 0.5;
-                    tracks.push([x.round() as i64, y.round() as i64]);
-                    visible.push(p.visible);
-                }
-            }
+            collect(&all, &mut tracks, &mut visible);
         }
         // Components, one thread: encoder per frame, decoder per pair, decoder + matching.
         let mut tokens = Vec::with_capacity(a.frames);
@@ -178,7 +250,18 @@ fn main() -> Result<()> {
         }
         eprintln!("repeat {}/{} done", r + 1, a.repeats);
     }
-    let video_ms = median(&mut video);
+    let video_ms = if a.stream_only {
+        f64::NAN
+    } else {
+        median(&mut video)
+    };
+    let opt = |v: &mut Vec<f64>| -> serde_json::Value {
+        if v.is_empty() {
+            serde_json::Value::Null
+        } else {
+            median(v).into()
+        }
+    };
     let out = serde_json::json!({
         "runtime": "pointst3r (tract-onnx 0.23.10)",
         "model": name,
@@ -191,10 +274,17 @@ fn main() -> Result<()> {
         "load_s": load_s,
         "encode_ms": median(&mut enc),
         "decode_ms": median(&mut dec),
-        "pair_ms": median(&mut pair),
-        "video_ms": video_ms,
-        "per_frame_ms": video_ms / (a.frames - 1) as f64,
-        "naive_per_frame_ms": if a.no_naive {
+        "pair_ms": opt(&mut pair),
+        "video_ms": if a.stream_only { serde_json::Value::Null } else { video_ms.into() },
+        "per_frame_ms": if a.stream_only {
+            serde_json::Value::Null
+        } else {
+            (video_ms / (a.frames - 1) as f64).into()
+        },
+        "stream_per_frame_ms": opt(&mut stream),
+        "stream3d_per_frame_ms": opt(&mut stream3d),
+        "pointmap_ms": opt(&mut pmap),
+        "naive_per_frame_ms": if a.no_naive || a.stream_only {
             serde_json::Value::Null
         } else {
             median(&mut naive).into()

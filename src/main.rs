@@ -63,6 +63,9 @@ struct ReportArgs {
     /// on one thread.
     #[arg(long)]
     threads: Option<usize>,
+    /// Frames of the first video streamed for the latency (the first is not timed).
+    #[arg(long, default_value_t = pointst3r::report::LATENCY_FRAMES)]
+    latency_frames: usize,
     /// Replace an earlier report in --out.
     #[arg(long)]
     force: bool,
@@ -80,6 +83,8 @@ struct ReportWorkerArgs {
     json: PathBuf,
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    #[arg(long, default_value_t = pointst3r::report::LATENCY_FRAMES)]
+    latency_frames: usize,
 }
 
 #[derive(Args)]
@@ -1082,10 +1087,14 @@ fn cmd_info(a: InfoArgs) -> Result<()> {
 }
 
 fn cmd_report_worker(a: ReportWorkerArgs) -> Result<()> {
-    let row =
-        pointst3r::report::run_worker(&a.dataset, &a.model, &a.predictions, a.threads, &mut |m| {
-            eprintln!("  {}: {m}", a.model.display())
-        })?;
+    let row = pointst3r::report::run_worker(
+        &a.dataset,
+        &a.model,
+        &a.predictions,
+        a.threads,
+        a.latency_frames,
+        &mut |m| eprintln!("  {}: {m}", a.model.display()),
+    )?;
     std::fs::write(&a.json, serde_json::to_string_pretty(&row)?)
         .with_context(|| format!("writing {}", a.json.display()))?;
     Ok(())
@@ -1138,6 +1147,8 @@ fn cmd_report(a: ReportArgs) -> Result<()> {
             .arg(&json)
             .arg("--threads")
             .arg(threads.to_string())
+            .arg("--latency-frames")
+            .arg(a.latency_frames.to_string())
             .status()
             .with_context(|| format!("running the report worker for {}", m.display()))?;
         if !status.success() {

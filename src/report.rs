@@ -21,7 +21,7 @@ use crate::runtime::{Bundle, ModelTracker, Network, PointTracker, Query, Tracker
 
 /// Queries of the latency measurement (an 8 x 8 grid on the first frame).
 pub const LATENCY_QUERIES: usize = 64;
-/// Frames pushed in the latency measurement (the first is not timed).
+/// Frames pushed in the latency measurement by default (the first is not timed).
 pub const LATENCY_FRAMES: usize = 25;
 
 /// What one worker measured for one bundle.
@@ -90,14 +90,21 @@ fn median(v: &[f64]) -> f64 {
 }
 
 /// The worker: measures `bundle` on `dataset` and returns its row (predictions written to
-/// `predictions`, which must not exist).
+/// `predictions`, which must not exist). Latency: the first `latency_frames` frames of the
+/// first video streamed (the first untimed), one thread.
 pub fn run_worker(
     dataset: &Path,
     bundle_dir: &Path,
     predictions: &Path,
     threads: usize,
+    latency_frames: usize,
     progress: &mut dyn FnMut(&str),
 ) -> Result<BundleRow> {
+    if latency_frames < 2 {
+        return Err(Error::Invalid(format!(
+            "latency needs at least 2 frames (the first is not timed), got {latency_frames}"
+        )));
+    }
     let ds = data::open(dataset, Format::Auto)?;
     if ds.is_empty() {
         return Err(Error::format(dataset, "the dataset has no videos"));
@@ -126,7 +133,7 @@ pub fn run_worker(
     };
     let mut tracker = PointTracker::new(net.clone(), (fw, fh), &queries, opts)?;
     let mut frame_ms = Vec::new();
-    for t in 0..LATENCY_FRAMES.min(video.num_frames()) {
+    for t in 0..latency_frames.min(video.num_frames()) {
         let img = video.frames.get(t, ds.path())?;
         let s = Instant::now();
         tracker.push_frame(&img)?;
@@ -273,9 +280,11 @@ pub fn descriptor_cosine(dataset: &Path, a: &Network, b: &Network) -> Result<f64
 /// The markdown table of `rows`.
 pub fn markdown(rows: &[BundleRow], dataset: &Path, cpu: &str) -> String {
     let mut s = format!(
-        "Dataset `{}`, query mode `first`; latency: median ms per target frame streaming 64 queries \
-         on one thread (encode + decode + match), {cpu}. Scores x100.\n\n",
-        dataset.display()
+        "Dataset `{}`, query mode `first`; latency: median ms per target frame over the first {} \
+         target frames of the first video, streaming 64 queries on one thread (encode + decode + \
+         match), {cpu}. Scores x100.\n\n",
+        dataset.display(),
+        rows.first().map_or(0, |r| r.frame_ms.len())
     );
     s += "| bundle | precision | MB | peak RSS MB | load s | ms/frame | AJ | delta_avg | OA | AJ dyn | delta_avg dyn | OA dyn | AJ static | delta_avg static | OA static | within 1 px | within 2 px | desc cosine |\n";
     s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";

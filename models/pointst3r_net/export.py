@@ -227,6 +227,10 @@ def main(argv=None):
     ap.add_argument("--name", help="bundle name in model.json")
     ap.add_argument("--no-vis", action="store_true", help="model without visibility heads (plain MASt3R)")
     ap.add_argument("--seed", type=int, default=0, help="seed for random initialisation (no --checkpoint)")
+    ap.add_argument("--init", choices=["random", "train"], default="random",
+                    help="without --checkpoint: 'random' draws every weight independently (a stand-in for "
+                         "a real checkpoint: view 2's decoder and head differ from view 1's); 'train' is the "
+                         "training initialisation (view 2 a copy of view 1, sub-pixel-tied heads)")
     ap.add_argument("--graphs", default="encoder,decoder,pointmap")
     ap.add_argument("--force", action="store_true", help="write into a non-empty --out")
     a = ap.parse_args(argv)
@@ -256,8 +260,8 @@ def main(argv=None):
                   "output_mode": args.get("output_mode")}
     else:
         cfg = get_config(a.config, has_vis=not a.no_vis)
-        net = build_model(cfg)
-        source = {"checkpoint": None, "note": f"random initialisation, seed {a.seed}"}
+        net = build_model(cfg, init=a.init)
+        source = {"checkpoint": None, "note": f"random initialisation ({a.init}), seed {a.seed}"}
     meta = export_bundle(net, out, name=a.name, source=source, graphs=tuple(a.graphs.split(",")))
     print(json.dumps({k: meta[k] for k in ("name", "precision", "files")}, indent=2))
 

@@ -6,6 +6,7 @@ pub mod net;
 pub mod optimize;
 pub mod qops;
 pub mod resize;
+pub mod sgemm;
 pub mod tracker;
 
 pub use bundle::Bundle;

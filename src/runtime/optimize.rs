@@ -76,8 +76,9 @@ pub fn fold_constants(model: &mut TypedModel) -> TractResult<usize> {
 }
 
 /// Turns a parsed ONNX graph (input facts set) into the optimised model the runtime plans:
-/// [`fold_constants`], the int8 fusions of `qops`, tract's declutter, another fold, tract's
-/// codegen, and a last fold for anything the codegen derived from weights.
+/// [`fold_constants`], the int8 fusions of `qops`, tract's declutter, another fold, our f32
+/// matmuls against constant weights (`sgemm`, AVX-512 CPUs), tract's codegen, and a last fold
+/// for anything the codegen derived from weights.
 pub fn optimize(model: InferenceModel) -> TractResult<TypedModel> {
     let mut model = model.into_typed()?;
     // Weights as plain constants first (f16 casts, int8 dequantisation, broadcast axes), so
@@ -90,6 +91,7 @@ pub fn optimize(model: InferenceModel) -> TractResult<TypedModel> {
     if fold_constants(&mut model)? > 0 {
         model.declutter()?;
     }
+    super::sgemm::swap_matmuls(&mut model)?;
     model.optimize()?;
     fold_constants(&mut model)?;
     Ok(model)

@@ -1,0 +1,1136 @@
+//! f32 matrix products under tract: our own cache-blocked AVX-512 kernel, swapped in for
+//! tract's on CPUs with AVX-512.
+//!
+//! At the full network's sizes (768 tokens, 1024-7168 channels) tract 0.23's f32 matmul
+//! (`avx512_mmm_f32_16x12`, whole-K panels) runs at ~50 GFLOP/s on one core of the
+//! Sapphire Rapids VM this project is measured on, a third of what MKL reaches there: a 16x12
+//! tile holds only 12 of the 32 vector registers as accumulators and its panels span the whole
+//! K axis, so every tile streams both operands from L2. [`sgemm`] is the classic BLIS layout
+//! instead: the right operand packed into KC x NR panels ([`PackedB`]; constant weights once,
+//! at load), the left packed per call into MC x KC blocks of MR-row micro-panels, and a
+//! 14 x 32 micro-kernel (28 accumulators, two weight vectors and one broadcast per step) whose
+//! weight panel stays in L1 across the block: 100-130 GFLOP/s on the same core
+//! (`cargo bench --bench sgemm`).
+//!
+//! [`swap_matmuls`] replaces every f32 `EinSum` that is a (batched) matrix product with rows
+//! of the output contiguous — the linear layers against constant weights and the attention
+//! products `Q K^T` and `A V` — with [`StridedMatMul`]. Set `POINTST3R_TRACT_MATMUL=1` to keep
+//! tract's kernels (comparisons).
+
+use std::sync::Arc;
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+
+/// Rows of the activation micro-panel (broadcast operand).
+pub const MR: usize = 14;
+/// Columns of the weight micro-panel (two 16-lane vectors).
+pub const NR: usize = 32;
+/// K-block: a KC x NR weight panel is 32 KiB (L1), a KC x MR activation panel 14 KiB.
+pub const KC: usize = 256;
+/// Activation rows per block (28 micro-panels): an MC x KC block is 392 KiB (L2).
+pub const MC: usize = 392;
+
+/// `B [k, n]` packed: per k-block of KC rows (the last may be shorter), per NR-column panel,
+/// `kc x NR` values, row after row (columns past `n` are zero).
+#[derive(Debug, Clone)]
+pub struct PackedB {
+    pub k: usize,
+    pub n: usize,
+    data: Vec<f32>,
+}
+
+impl PackedB {
+    /// Packs the row-major `b [k, n]`.
+    pub fn new(b: &[f32], k: usize, n: usize) -> PackedB {
+        assert_eq!(
+            b.len(),
+            k * n,
+            "PackedB::new: {} values for {k} x {n}",
+            b.len()
+        );
+        let mut p = PackedB {
+            k,
+            n,
+            data: Vec::new(),
+        };
+        p.pack(
+            b,
+            Mat {
+                off: 0,
+                rs: n,
+                cs: 1,
+            },
+        );
+        p
+    }
+
+    /// Repacks from `b` (element (kk, j) at `m.off + kk * m.rs + j * m.cs`), reusing the buffer.
+    fn pack(&mut self, b: &[f32], m: Mat) {
+        let (k, n) = (self.k, self.n);
+        let np = n.div_ceil(NR);
+        self.data.clear();
+        self.data.resize(k * np * NR, 0.0);
+        let data = &mut self.data;
+        let mut off = 0;
+        for k0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - k0);
+            for p in 0..np {
+                let (c0, c1) = (p * NR, ((p + 1) * NR).min(n));
+                for kk in 0..kc {
+                    let row = m.off + (k0 + kk) * m.rs;
+                    let dst = &mut data[off + kk * NR..off + kk * NR + (c1 - c0)];
+                    if m.cs == 1 {
+                        dst.copy_from_slice(&b[row + c0..row + c1]);
+                    } else {
+                        for (j, d) in dst.iter_mut().enumerate() {
+                            *d = b[row + (c0 + j) * m.cs];
+                        }
+                    }
+                }
+                off += kc * NR;
+            }
+        }
+    }
+
+    fn panels(&self) -> usize {
+        self.n.div_ceil(NR)
+    }
+
+    /// Panel `p` of the k-block starting at row `k0`.
+    fn panel(&self, k0: usize, p: usize) -> &[f32] {
+        let kc = KC.min(self.k - k0);
+        let off = k0 * self.panels() * NR + p * kc * NR;
+        &self.data[off..off + kc * NR]
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.data.len() * 4
+    }
+}
+
+/// Where a matrix lies in a flat buffer: element (i, j) at `off + i * rs + j * cs`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Mat {
+    pub off: usize,
+    pub rs: usize,
+    pub cs: usize,
+}
+
+/// Packs rows `m0..m0 + mc`, columns `k0..k0 + kc` of `a` into MR-row micro-panels
+/// (`kc x MR` each, column after column; rows past the block are zero).
+fn pack_a(
+    a: &[f32],
+    am: Mat,
+    (m0, mc): (usize, usize),
+    (k0, kc): (usize, usize),
+    out: &mut Vec<f32>,
+) {
+    let panels = mc.div_ceil(MR);
+    out.clear();
+    out.resize(panels * kc * MR, 0.0);
+    for p in 0..panels {
+        let base = p * kc * MR;
+        for r in 0..MR.min(mc - p * MR) {
+            let row = am.off + (m0 + p * MR + r) * am.rs + k0 * am.cs;
+            if am.cs == 1 {
+                for (kk, &v) in a[row..row + kc].iter().enumerate() {
+                    out[base + kk * MR + r] = v;
+                }
+            } else {
+                for kk in 0..kc {
+                    out[base + kk * MR + r] = a[row + kk * am.cs];
+                }
+            }
+        }
+    }
+}
+
+/// Which micro-kernel runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Scalar,
+    Avx512,
+}
+
+impl Isa {
+    pub fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return Isa::Avx512;
+        }
+        Isa::Scalar
+    }
+}
+
+/// `c [m, n] = a [m, k] . b` for row-major `a` and `c`, with the micro-kernel of `isa`
+/// (`Isa::Avx512` only where [`Isa::detect`] returned it; otherwise it falls back to scalar).
+pub fn sgemm_packed(
+    isa: Isa,
+    a: &[f32],
+    b: &PackedB,
+    c: &mut [f32],
+    m: usize,
+    scratch: &mut Vec<f32>,
+) {
+    let (k, n) = (b.k, b.n);
+    assert_eq!(
+        a.len(),
+        m * k,
+        "sgemm_packed: a holds {} values, not {m} x {k}",
+        a.len()
+    );
+    assert_eq!(
+        c.len(),
+        m * n,
+        "sgemm_packed: c holds {} values, not {m} x {n}",
+        c.len()
+    );
+    sgemm(
+        isa,
+        a,
+        Mat {
+            off: 0,
+            rs: k,
+            cs: 1,
+        },
+        b,
+        None,
+        c,
+        (0, n),
+        m,
+        scratch,
+    );
+}
+
+/// `c = a [m, k] . b [k, n] (+ bias [n] on every row)` with `a` at `am` in its buffer and
+/// row i of `c` at `c[c0 + i * ldc..][..n]` (`(c0, ldc)`).
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm(
+    isa: Isa,
+    a: &[f32],
+    am: Mat,
+    b: &PackedB,
+    bias: Option<&[f32]>,
+    c: &mut [f32],
+    (c0, ldc): (usize, usize),
+    m: usize,
+    scratch: &mut Vec<f32>,
+) {
+    let (k, n) = (b.k, b.n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        am.off + (m - 1) * am.rs + k.saturating_sub(1) * am.cs < a.len().max(1),
+        "sgemm: a too short"
+    );
+    assert!(c0 + (m - 1) * ldc + n <= c.len(), "sgemm: c too short");
+    assert!(
+        bias.is_none_or(|v| v.len() == n),
+        "sgemm: bias is not n long"
+    );
+    let isa = if isa == Isa::Avx512 && Isa::detect() == Isa::Avx512 {
+        Isa::Avx512
+    } else {
+        Isa::Scalar
+    };
+    if k == 0 {
+        for i in 0..m {
+            let row = &mut c[c0 + i * ldc..c0 + i * ldc + n];
+            match bias {
+                Some(v) => row.copy_from_slice(v),
+                None => row.fill(0.0),
+            }
+        }
+        return;
+    }
+    // Padded to whole panels so the kernels read NR values per panel.
+    let bias: Option<Vec<f32>> = bias.map(|v| {
+        let mut p = v.to_vec();
+        p.resize(b.panels() * NR, 0.0);
+        p
+    });
+    for k0 in (0..k).step_by(KC) {
+        let kc = KC.min(k - k0);
+        let first = k0 == 0;
+        for m0 in (0..m).step_by(MC) {
+            let mc = MC.min(m - m0);
+            pack_a(a, am, (m0, mc), (k0, kc), scratch);
+            for p in 0..b.panels() {
+                let bp = b.panel(k0, p);
+                let cols = NR.min(n - p * NR);
+                for ip in 0..mc.div_ceil(MR) {
+                    let rows = MR.min(mc - ip * MR);
+                    let ap = &scratch[ip * kc * MR..(ip + 1) * kc * MR];
+                    let tile = Tile {
+                        off: c0 + (m0 + ip * MR) * ldc + p * NR,
+                        ldc,
+                        rows,
+                        cols,
+                        first,
+                        bias: bias
+                            .as_deref()
+                            .filter(|_| first)
+                            .map(|v| &v[p * NR..(p + 1) * NR]),
+                    };
+                    match isa {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: AVX-512F was detected just above; `ap` holds kc * MR values,
+                        // `bp` kc * NR, and the tile's rows x cols elements of `c` are in
+                        // bounds (checked inside before any access).
+                        Isa::Avx512 => unsafe { avx512::kernel(kc, ap, bp, c, tile) },
+                        _ => kernel_scalar(kc, ap, bp, c, tile),
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Where a micro-kernel's MR x NR result goes in `c`: rows / cols actually stored, whether
+/// it overwrites (first k-block) or accumulates, and the NR bias values added to every row
+/// (first k-block only).
+#[derive(Debug, Clone, Copy)]
+struct Tile<'b> {
+    off: usize,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    first: bool,
+    bias: Option<&'b [f32]>,
+}
+
+/// The scalar reference micro-kernel (same packing, same order of additions per k-block).
+fn kernel_scalar(kc: usize, ap: &[f32], bp: &[f32], c: &mut [f32], t: Tile) {
+    let mut acc = [[0f32; NR]; MR];
+    for kk in 0..kc {
+        let b = &bp[kk * NR..(kk + 1) * NR];
+        for (r, acc_r) in acc.iter_mut().enumerate() {
+            let a = ap[kk * MR + r];
+            for (x, &bv) in acc_r.iter_mut().zip(b) {
+                *x = a.mul_add(bv, *x);
+            }
+        }
+    }
+    for (r, acc_r) in acc.iter().enumerate().take(t.rows) {
+        let row = &mut c[t.off + r * t.ldc..t.off + r * t.ldc + t.cols];
+        for (j, (dst, &v)) in row.iter_mut().zip(acc_r).enumerate() {
+            *dst = if t.first {
+                v + t.bias.map_or(0.0, |b| b[j])
+            } else {
+                *dst + v
+            };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Tile, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// The 14 x 32 micro-kernel: per k, two 16-lane weight vectors and 14 broadcast
+    /// activations into 28 accumulators (fused multiply-add, as `kernel_scalar`'s
+    /// `mul_add`), then a masked store / accumulate of the tile.
+    ///
+    /// # Safety
+    /// AVX-512F must be available.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn kernel(kc: usize, ap: &[f32], bp: &[f32], c: &mut [f32], t: Tile) {
+        assert!(ap.len() >= kc * MR && bp.len() >= kc * NR);
+        assert!(t.rows <= MR && t.cols <= NR && t.rows > 0 && t.cols > 0);
+        assert!(t.off + (t.rows - 1) * t.ldc + t.cols <= c.len());
+        assert!(t.bias.is_none_or(|b| b.len() >= NR));
+        let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+        let a = ap.as_ptr();
+        let b = bp.as_ptr();
+        for kk in 0..kc {
+            // SAFETY (all raw reads): kk < kc and the asserts above bound every offset.
+            let b0 = unsafe { _mm512_loadu_ps(b.add(kk * NR)) };
+            let b1 = unsafe { _mm512_loadu_ps(b.add(kk * NR + 16)) };
+            let ar = unsafe { a.add(kk * MR) };
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let x = _mm512_set1_ps(unsafe { *ar.add(r) });
+                acc_r[0] = _mm512_fmadd_ps(x, b0, acc_r[0]);
+                acc_r[1] = _mm512_fmadd_ps(x, b1, acc_r[1]);
+            }
+        }
+        let mask = |n: usize| -> __mmask16 {
+            if n >= 16 {
+                0xffff
+            } else {
+                ((1u32 << n) - 1) as u16
+            }
+        };
+        let (m0, m1) = (mask(t.cols), mask(t.cols.saturating_sub(16)));
+        // SAFETY: the bias slice holds NR values (asserted above).
+        let bias = t.bias.map(|b| unsafe {
+            (
+                _mm512_loadu_ps(b.as_ptr()),
+                _mm512_loadu_ps(b.as_ptr().add(16)),
+            )
+        });
+        let cp = c.as_mut_ptr();
+        for (r, acc_r) in acc.iter().enumerate().take(t.rows) {
+            // SAFETY: lanes outside the masks are neither read nor written; the lanes inside
+            // are the first `cols` elements of row r, in bounds by the assert above.
+            unsafe {
+                let p = cp.add(t.off + r * t.ldc);
+                let (mut v0, mut v1) = (acc_r[0], acc_r[1]);
+                if !t.first {
+                    v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, p));
+                    v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, p.add(16)));
+                } else if let Some((b0, b1)) = bias {
+                    v0 = _mm512_add_ps(v0, b0);
+                    v1 = _mm512_add_ps(v1, b1);
+                }
+                _mm512_mask_storeu_ps(p, m0, v0);
+                _mm512_mask_storeu_ps(p.add(16), m1, v1);
+            }
+        }
+    }
+}
+
+/// How a (batched) product lies in its tensors: `out[b.., i, j] = sum_kk x[b.., i, kk] *
+/// w[b.., kk, j]`, every axis given by its stride in each tensor (row-major elements).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Plan {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    /// `x`'s strides along m and k.
+    pub x: (usize, usize),
+    /// `w`'s strides along k and n.
+    pub w: (usize, usize),
+    /// The output's stride along m (along n it is 1).
+    pub om: usize,
+    /// Batch axes: (size, stride in x, in w, in the output).
+    pub batch: Vec<(usize, usize, usize, usize)>,
+    pub out_shape: TVec<usize>,
+}
+
+impl Plan {
+    /// Offsets of every batch entry in x, w and the output.
+    fn batch_offsets(&self) -> Vec<(usize, usize, usize)> {
+        let mut v = vec![(0, 0, 0)];
+        for &(size, sx, sw, so) in &self.batch {
+            v = v
+                .iter()
+                .flat_map(|&(x, w, o)| (0..size).map(move |i| (x + i * sx, w + i * sw, o + i * so)))
+                .collect();
+        }
+        v
+    }
+
+    fn flops(&self) -> usize {
+        2 * self.m * self.k * self.n * self.batch.iter().map(|b| b.0).product::<usize>()
+    }
+}
+
+/// A [`Plan`]'s product: `x` the first input; `w` packed at load (`weights`) or the second
+/// input, packed per batch entry per call.
+#[derive(Debug, Clone)]
+pub struct StridedMatMul {
+    pub plan: Plan,
+    pub weights: Option<Arc<PackedB>>,
+    /// A constant `[n]` added to every output row (a following bias `Add`, fused).
+    pub bias: Option<Arc<Vec<f32>>>,
+    pub isa: Isa,
+}
+
+impl PartialEq for StridedMatMul {
+    fn eq(&self, other: &Self) -> bool {
+        self.plan == other.plan
+            && self.isa == other.isa
+            && self.bias == other.bias
+            && match (&self.weights, &other.weights) {
+                (Some(a), Some(b)) => Arc::ptr_eq(a, b),
+                (None, None) => true,
+                _ => false,
+            }
+    }
+}
+impl Eq for StridedMatMul {}
+
+impl Op for StridedMatMul {
+    fn name(&self) -> StaticName {
+        "pointst3r.StridedMatMul".into()
+    }
+    fn info(&self) -> TractResult<Vec<String>> {
+        let p = &self.plan;
+        Ok(vec![format!(
+            "m: {} k: {} n: {} batch: {} weights: {}{} ({:?}, MR {MR} NR {NR} KC {KC} MC {MC})",
+            p.m,
+            p.k,
+            p.n,
+            p.batch.iter().map(|b| b.0).product::<usize>(),
+            if self.weights.is_some() {
+                "packed at load"
+            } else {
+                "packed per call"
+            },
+            if self.bias.is_some() {
+                ", bias fused"
+            } else {
+                ""
+            },
+            self.isa
+        )])
+    }
+    op_as_typed_op!();
+}
+
+thread_local! {
+    /// Per-thread packing buffers: the left operand's block, and the right operand when it
+    /// is not a constant. Reused across calls.
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+fn plain_f32<'a>(t: &'a TValue, what: &str) -> TractResult<&'a [f32]> {
+    t.try_as_plain_ram()
+        .with_context(|| format!("StridedMatMul {what}: not in plain memory"))?
+        .as_slice::<f32>()
+}
+
+impl EvalOp for StridedMatMul {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let p = &self.plan;
+        let x = plain_f32(&inputs[0], "input")?;
+        // Every element of the output is written by the product (zeroing: one pass over it).
+        let mut y = Tensor::zero::<f32>(&p.out_shape)?;
+        {
+            let mut yv = y.try_as_plain_ram_mut()?;
+            let ys = yv.as_slice_mut::<f32>()?;
+            SCRATCH.with(|s| -> TractResult<()> {
+                let mut s = s.borrow_mut();
+                let (apack, bbuf) = &mut *s;
+                let mut dynamic = PackedB {
+                    k: p.k,
+                    n: p.n,
+                    data: std::mem::take(bbuf),
+                };
+                for (xo, wo, oo) in p.batch_offsets() {
+                    let b = match &self.weights {
+                        Some(b) => &**b,
+                        None => {
+                            let w = plain_f32(&inputs[1], "weights")?;
+                            ensure!(
+                                wo + (p.k - 1) * p.w.0 + (p.n - 1) * p.w.1 < w.len(),
+                                "weights too short"
+                            );
+                            dynamic.pack(
+                                w,
+                                Mat {
+                                    off: wo,
+                                    rs: p.w.0,
+                                    cs: p.w.1,
+                                },
+                            );
+                            &dynamic
+                        }
+                    };
+                    ensure!(
+                        xo + (p.m - 1) * p.x.0 + (p.k - 1) * p.x.1 < x.len(),
+                        "input too short"
+                    );
+                    let am = Mat {
+                        off: xo,
+                        rs: p.x.0,
+                        cs: p.x.1,
+                    };
+                    sgemm(
+                        self.isa,
+                        x,
+                        am,
+                        b,
+                        self.bias.as_deref().map(|v| &v[..]),
+                        ys,
+                        (oo, p.om),
+                        p.m,
+                        apack,
+                    );
+                }
+                *bbuf = dynamic.data;
+                Ok(())
+            })?;
+        }
+        Ok(tvec!(y.into_tvalue()))
+    }
+}
+
+impl TypedOp for StridedMatMul {
+    as_op!();
+
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(
+            inputs.iter().all(|f| f.datum_type == f32::datum_type()),
+            "StridedMatMul wants f32"
+        );
+        Ok(tvec!(f32::fact(&*self.plan.out_shape)))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        Ok(tvec!((
+            Cost::FMA(f32::datum_type()),
+            (self.plan.flops() / 2).into()
+        )))
+    }
+}
+
+fn row_major_strides(shape: &[usize]) -> Vec<usize> {
+    let mut s = vec![1; shape.len()];
+    for i in (0..shape.len().saturating_sub(1)).rev() {
+        s[i] = s[i + 1] * shape[i + 1];
+    }
+    s
+}
+
+/// Products smaller than this (FLOPs) stay with tract.
+const MIN_FLOPS: usize = 1 << 16;
+
+/// The [`Plan`] of an f32 EinSum that is a (batched) matrix product: leaving out axes of
+/// size 1, every axis is a batch axis (in both inputs and the output), an m axis (first input
+/// and output), a k axis (both inputs) or an n axis (second input and output); the axes of
+/// each of m, k and n merge into one (adjacent in every tensor holding them, in the same
+/// order), and n is the output's innermost axis. `None` for anything else.
+fn plan(op: &EinSum, xs: &[usize], ws: &[usize], os: &[usize]) -> Option<Plan> {
+    if op.q_params.is_some() || op.operating_dt != f32::datum_type() {
+        return None;
+    }
+    let st = [
+        row_major_strides(xs),
+        row_major_strides(ws),
+        row_major_strides(os),
+    ];
+    // Per kind, the axes as (size, [position, stride] in x, w, out).
+    type Ax = (usize, [Option<(usize, usize)>; 3]);
+    let (mut batch, mut mm, mut kk, mut nn): (Vec<Ax>, Vec<Ax>, Vec<Ax>, Vec<Ax>) =
+        Default::default();
+    for axis in op.axes.iter_all_axes() {
+        let pos = [&axis.inputs[0], &axis.inputs[1], &axis.outputs[0]];
+        if pos.iter().any(|p| p.len() > 1) {
+            return None;
+        }
+        let shapes = [xs, ws, os];
+        let mut at = [None; 3];
+        let mut size = 1;
+        for t in 0..3 {
+            if let Some(&i) = pos[t].first() {
+                let d = shapes[t][i];
+                if size != 1 && d != 1 && d != size {
+                    return None;
+                }
+                size = size.max(d);
+                at[t] = Some((i, st[t][i]));
+            }
+        }
+        if size == 1 {
+            continue;
+        }
+        if at.iter().flatten().any(|&(i, _)| {
+            let t = at
+                .iter()
+                .position(|a| a.map(|a| a.0) == Some(i))
+                .unwrap_or(0);
+            shapes[t][i] != size
+        }) {
+            return None;
+        }
+        let dst = match (at[0].is_some(), at[1].is_some(), at[2].is_some()) {
+            (true, true, true) => &mut batch,
+            (true, false, true) => &mut mm,
+            (true, true, false) => &mut kk,
+            (false, true, true) => &mut nn,
+            _ => return None,
+        };
+        dst.push((size, at));
+    }
+    // Merges a kind's axes (ordered by position in every tensor holding them) into one
+    // (size, strides per tensor).
+    let merge = |mut axes: Vec<Ax>| -> Option<(usize, [usize; 3])> {
+        if axes.is_empty() {
+            return None;
+        }
+        let t0 = (0..3).find(|&t| axes[0].1[t].is_some())?;
+        axes.sort_by_key(|a| a.1[t0].map(|p| p.0));
+        for w in axes.windows(2) {
+            let (outer, inner) = (&w[0], &w[1]);
+            for t in 0..3 {
+                match (outer.1[t], inner.1[t]) {
+                    (Some((po, so)), Some((pi, si))) => {
+                        if po >= pi || so != si * inner.0 {
+                            return None;
+                        }
+                    }
+                    (None, None) => {}
+                    _ => return None,
+                }
+            }
+        }
+        let last = axes.last()?;
+        let strides = [0, 1, 2].map(|t| last.1[t].map_or(0, |p| p.1));
+        Some((axes.iter().map(|a| a.0).product(), strides))
+    };
+    let (m, ms) = merge(mm)?;
+    let (k, ks) = merge(kk)?;
+    let (n, ns) = merge(nn)?;
+    if ns[2] != 1 {
+        return None;
+    }
+    let plan = Plan {
+        m,
+        k,
+        n,
+        x: (ms[0], ks[0]),
+        w: (ks[1], ns[1]),
+        om: ms[2],
+        batch: batch
+            .iter()
+            .map(|(size, at)| {
+                (
+                    *size,
+                    at[0].map_or(0, |p| p.1),
+                    at[1].map_or(0, |p| p.1),
+                    at[2].map_or(0, |p| p.1),
+                )
+            })
+            .collect(),
+        out_shape: os.into(),
+    };
+    (plan.flops() >= MIN_FLOPS).then_some(plan)
+}
+
+/// The bias of an `Add` that alone reads `node`'s product and adds a constant `[n]` to every
+/// row (shaped `[1, .., 1, n]` against the output), and that Add's node id.
+fn fusable_bias(
+    model: &TypedModel,
+    node: &TypedNode,
+    plan: &Plan,
+) -> TractResult<Option<(Arc<Vec<f32>>, usize)>> {
+    use tract_onnx::tract_core::ops::binary::TypedBinOp;
+    use tract_onnx::tract_core::ops::math::Add;
+    let out = OutletId::new(node.id, 0);
+    let [succ] = &*node.outputs[0].successors else {
+        return Ok(None);
+    };
+    if model.output_outlets()?.contains(&out) {
+        return Ok(None);
+    }
+    let add = model.node(succ.node);
+    let is_add = add
+        .op_as::<TypedBinOp>()
+        .is_some_and(|b| b.0.downcast_ref::<Add>().is_some());
+    if !is_add || add.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let Some(k) = model.outlet_fact(add.inputs[1 - succ.slot])?.konst.clone() else {
+        return Ok(None);
+    };
+    let os = &plan.out_shape;
+    if k.datum_type() != f32::datum_type()
+        || k.rank() > os.len()
+        || model
+            .outlet_fact(OutletId::new(add.id, 0))?
+            .shape
+            .as_concrete()
+            != Some(&os[..])
+    {
+        return Ok(None);
+    }
+    // The bias, right-aligned: the output's innermost axes holding n, 1 elsewhere.
+    let mut bshape = vec![1; os.len() - k.rank()];
+    bshape.extend_from_slice(k.shape());
+    let (mut prod, mut inner) = (1, os.len());
+    while prod < plan.n && inner > 0 {
+        inner -= 1;
+        prod *= os[inner];
+    }
+    let fits = prod == plan.n
+        && bshape
+            .iter()
+            .zip(os.iter())
+            .enumerate()
+            .all(|(i, (&b, &o))| if i >= inner { b == o } else { b == 1 });
+    if !fits {
+        return Ok(None);
+    }
+    let kv = k.try_as_plain_ram().context("bias not in plain memory")?;
+    Ok(Some((Arc::new(kv.as_slice::<f32>()?.to_vec()), add.id)))
+}
+
+/// Swaps every f32 EinSum [`plan`] accepts for a [`StridedMatMul`] (a constant second
+/// operand without batch axes packed now), on CPUs with AVX-512; elsewhere tract's kernels
+/// stay. Run on the decluttered model, before codegen. Patches go in batches so the replaced
+/// weights are freed as the packed ones are made (peak memory: the weights plus one batch).
+/// Returns how many were swapped.
+pub fn swap_matmuls(model: &mut TypedModel) -> TractResult<usize> {
+    let isa = Isa::detect();
+    if isa != Isa::Avx512 || std::env::var_os("POINTST3R_TRACT_MATMUL").is_some_and(|v| v != "0") {
+        return Ok(0);
+    }
+    const BATCH_BYTES: usize = 256 << 20;
+    let mut swapped = 0;
+    let mut skip = std::collections::HashSet::new();
+    loop {
+        let mut patch = TypedModelPatch::default();
+        let (mut bytes, mut n) = (0, 0);
+        for id in model.eval_order()? {
+            let node = &model.nodes[id];
+            let Some(op) = node.op_as::<EinSum>() else {
+                continue;
+            };
+            if node.inputs.len() != 2 || skip.contains(&node.name) {
+                continue;
+            }
+            let xf = model.outlet_fact(node.inputs[0])?;
+            let wf = model.outlet_fact(node.inputs[1])?;
+            let of = model.outlet_fact(OutletId::new(id, 0))?;
+            let (Some(xs), Some(ws), Some(os)) = (
+                xf.shape.as_concrete(),
+                wf.shape.as_concrete(),
+                of.shape.as_concrete(),
+            ) else {
+                continue;
+            };
+            let types_ok = [xf, wf, of]
+                .iter()
+                .all(|f| f.datum_type == f32::datum_type());
+            let Some(plan) = plan(op, xs, ws, os).filter(|_| types_ok && xf.konst.is_none()) else {
+                skip.insert(node.name.clone());
+                continue;
+            };
+            let weights = match &wf.konst {
+                Some(w) if plan.batch.is_empty() => {
+                    let wv = w
+                        .try_as_plain_ram()
+                        .context("constant weight not in plain memory")?;
+                    let mut b = PackedB {
+                        k: plan.k,
+                        n: plan.n,
+                        data: Vec::new(),
+                    };
+                    b.pack(
+                        wv.as_slice::<f32>()?,
+                        Mat {
+                            off: 0,
+                            rs: plan.w.0,
+                            cs: plan.w.1,
+                        },
+                    );
+                    bytes += b.bytes();
+                    Some(Arc::new(b))
+                }
+                _ => None,
+            };
+            let mut ins = vec![patch.tap_model(model, node.inputs[0])?];
+            if weights.is_none() {
+                ins.push(patch.tap_model(model, node.inputs[1])?);
+            }
+            let (bias, last) =
+                fusable_bias(model, node, &plan)?.map_or((None, id), |(b, add)| (Some(b), add));
+            let op = StridedMatMul {
+                plan,
+                weights,
+                bias,
+                isa,
+            };
+            let y = patch.wire_node(format!("{}.strided", node.name), op, &ins)?;
+            patch.shunt_outside(model, OutletId::new(last, 0), y[0])?;
+            n += 1;
+            if bytes >= BATCH_BYTES {
+                break;
+            }
+        }
+        if n == 0 {
+            return Ok(swapped);
+        }
+        patch.apply(model)?;
+        *model = std::mem::take(model).into_compact()?;
+        swapped += n;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn noise(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn naive(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+        let mut c = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k)
+                    .map(|kk| f64::from(a[i * k + kk]) * f64::from(b[kk * n + j]))
+                    .sum::<f64>() as f32;
+            }
+        }
+        c
+    }
+
+    /// Shapes with every tail: m not a multiple of MR or MC, k not of KC, n not of NR.
+    const SHAPES: [(usize, usize, usize); 6] = [
+        (1, 1, 1),
+        (5, 3, 7),
+        (13, 257, 33),
+        (37, 300, 45),
+        (400, 512, 64),
+        (14, 256, 32),
+    ];
+
+    #[test]
+    fn scalar_matches_naive_product() {
+        for (i, &(m, k, n)) in SHAPES.iter().enumerate() {
+            let (a, b) = (noise(m * k, i as u32), noise(k * n, 100 + i as u32));
+            let want = naive(&a, &b, m, k, n);
+            let mut c = vec![f32::NAN; m * n];
+            sgemm_packed(
+                Isa::Scalar,
+                &a,
+                &PackedB::new(&b, k, n),
+                &mut c,
+                m,
+                &mut Vec::new(),
+            );
+            for (x, y) in c.iter().zip(&want) {
+                assert!(
+                    (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                    "{m}x{k}x{n}: {x} vs {y}"
+                );
+            }
+        }
+    }
+
+    /// The AVX-512 kernel against the scalar kernel: same packing and order of fused
+    /// multiply-adds, so bit-identical.
+    #[test]
+    fn avx512_matches_scalar_kernel() {
+        if Isa::detect() != Isa::Avx512 {
+            eprintln!("no AVX-512 on this CPU: only the scalar kernel is tested");
+            return;
+        }
+        for (i, &(m, k, n)) in SHAPES.iter().enumerate() {
+            let (a, b) = (noise(m * k, i as u32), noise(k * n, 100 + i as u32));
+            let pb = PackedB::new(&b, k, n);
+            let (mut c0, mut c1) = (vec![f32::NAN; m * n], vec![f32::NAN; m * n]);
+            sgemm_packed(Isa::Scalar, &a, &pb, &mut c0, m, &mut Vec::new());
+            sgemm_packed(Isa::Avx512, &a, &pb, &mut c1, m, &mut Vec::new());
+            assert_eq!(c0, c1, "{m}x{k}x{n}");
+            // With a bias, into a wider output (row stride n + 3).
+            let bias = noise(n, 9);
+            let am = Mat {
+                off: 0,
+                rs: k,
+                cs: 1,
+            };
+            let (mut d0, mut d1) = (vec![f32::NAN; m * (n + 3)], vec![f32::NAN; m * (n + 3)]);
+            sgemm(
+                Isa::Scalar,
+                &a,
+                am,
+                &pb,
+                Some(&bias),
+                &mut d0,
+                (0, n + 3),
+                m,
+                &mut Vec::new(),
+            );
+            sgemm(
+                Isa::Avx512,
+                &a,
+                am,
+                &pb,
+                Some(&bias),
+                &mut d1,
+                (0, n + 3),
+                m,
+                &mut Vec::new(),
+            );
+            for i in 0..m {
+                let (r0, r1) = (
+                    &d0[i * (n + 3)..i * (n + 3) + n],
+                    &d1[i * (n + 3)..i * (n + 3) + n],
+                );
+                assert_eq!(r0, r1, "{m}x{k}x{n} row {i}");
+                for j in 0..n {
+                    // The bias joins the first k-block's sum: equal up to rounding.
+                    let want = c0[i * n + j] + bias[j];
+                    assert!(
+                        (r0[j] - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                        "bias added once"
+                    );
+                }
+                assert!(
+                    d1[i * (n + 3) + n..(i + 1) * (n + 3)]
+                        .iter()
+                        .all(|v| v.is_nan()),
+                    "row padding untouched"
+                );
+            }
+        }
+    }
+
+    /// The forms tract's declutter leaves ONNX MatMuls in (unit axes dropped or added, the
+    /// heads' K split in two): the pass swaps each and the plan computes tract's product.
+    #[test]
+    fn swapped_plans_match_tract() -> TractResult<()> {
+        let (m, k, n) = (37, 300, 45);
+        let cases: [(&str, Vec<usize>, Vec<usize>); 5] = [
+            ("bmk,kn->bmn", vec![1, m, k], vec![k, n]),
+            ("km,kn->mn", vec![k, m], vec![k, n]),
+            ("amk,kn->mn", vec![1, m, k], vec![k, n]),
+            ("mk,kn->amn", vec![m, k], vec![k, n]),
+            ("mbk,bkn->amn", vec![m, 4, k / 4], vec![4, k / 4, n]),
+        ];
+        let w = noise(k * n, 7);
+        check_cases(&cases, &w, true)
+    }
+
+    /// The attention products as tract's declutter leaves them (`Q K^T` with the heads as a
+    /// batch axis and K transposed; `A V` with V's heads between its k and n axes): both
+    /// operands dynamic, packed per call.
+    #[test]
+    fn attention_products_match_tract() -> TractResult<()> {
+        let (h, t, d) = (3, 37, 20);
+        let cases: [(&str, Vec<usize>, Vec<usize>); 2] = [
+            ("abmk,abnk->bmn", vec![1, h, t, d], vec![1, h, t, d]),
+            ("bmk,akcbn->mbn", vec![h, t, t], vec![1, t, 1, h, d]),
+        ];
+        check_cases(&cases, &[], false)
+    }
+
+    /// Builds each `(expr, x shape, w shape)` EinSum (w constant when `const_w`, from `w`),
+    /// swaps it, and compares the plan's output with tract's own.
+    fn check_cases(
+        cases: &[(&str, Vec<usize>, Vec<usize>)],
+        w: &[f32],
+        const_w: bool,
+    ) -> TractResult<()> {
+        for (expr, xshape, wshape) in cases {
+            let wlen: usize = wshape.iter().product();
+            let wdata = if const_w { w.to_vec() } else { noise(wlen, 11) };
+            let build = || -> TractResult<TypedModel> {
+                let mut model = TypedModel::default();
+                let x = model.add_source("x", f32::fact(xshape))?;
+                let wk = if const_w {
+                    model.add_const("w", tensor1(&wdata).into_shape(wshape)?)?
+                } else {
+                    model.add_source("w", f32::fact(wshape))?
+                };
+                let axes: AxesMapping = expr.parse()?;
+                let y = model.wire_node("mm", EinSum::new(axes, f32::datum_type()), &[x, wk])?[0];
+                model.select_output_outlets(&[y])?;
+                Ok(model)
+            };
+            let mut ours = build()?;
+            let swapped = swap_matmuls(&mut ours)?;
+            if Isa::detect() == Isa::Avx512 {
+                assert_eq!(swapped, 1, "{expr}");
+            }
+            let xlen: usize = xshape.iter().product();
+            let x = tensor1(&noise(xlen, 3)).into_shape(xshape)?;
+            let mut inputs = tvec!(x.into_tvalue());
+            if !const_w {
+                inputs.push(tensor1(&wdata).into_shape(wshape)?.into_tvalue());
+            }
+            let theirs = build()?
+                .into_optimized()?
+                .into_runnable()?
+                .run(inputs.clone())?;
+            let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
+            let (a, b) = (
+                got[0].to_plain_array_view::<f32>()?,
+                theirs[0].to_plain_array_view::<f32>()?,
+            );
+            assert_eq!(a.shape(), b.shape(), "{expr}");
+            for (x, y) in a.iter().zip(b.iter()) {
+                assert!(
+                    (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                    "{expr}: {x} vs {y}"
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// A following `Add` of a `[n]` bias is fused into the product (one node left) and the
+    /// plan computes tract's result.
+    #[test]
+    fn bias_add_is_fused() -> TractResult<()> {
+        let (m, k, n) = (37, 300, 45);
+        let (w, bias) = (noise(k * n, 7), noise(n, 8));
+        let build = || -> TractResult<TypedModel> {
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", f32::fact([1, m, k]))?;
+            let wk = model.add_const("w", tensor1(&w).into_shape(&[k, n])?)?;
+            let bk = model.add_const("b", tensor1(&bias).into_shape(&[1, 1, n])?)?;
+            let axes: AxesMapping = "bmk,kn->bmn".parse()?;
+            let y = model.wire_node("mm", EinSum::new(axes, f32::datum_type()), &[x, wk])?[0];
+            let z = model.wire_node("add", tract_onnx::tract_core::ops::math::add(), &[y, bk])?[0];
+            model.select_output_outlets(&[z])?;
+            Ok(model)
+        };
+        let mut ours = build()?;
+        if swap_matmuls(&mut ours)? == 0 {
+            return Ok(()); // no AVX-512: nothing to compare
+        }
+        assert!(ours.nodes.iter().all(|n| n.op.name() != "Add"), "{ours}");
+        assert!(ours
+            .nodes
+            .iter()
+            .any(|n| n.op.info().unwrap().concat().contains("bias fused")));
+        let x = tensor1(&noise(m * k, 3)).into_shape(&[1, m, k])?;
+        let theirs = build()?
+            .into_optimized()?
+            .into_runnable()?
+            .run(tvec!(x.clone().into_tvalue()))?;
+        let got = ours
+            .into_optimized()?
+            .into_runnable()?
+            .run(tvec!(x.into_tvalue()))?;
+        let (a, b) = (
+            got[0].to_plain_array_view::<f32>()?,
+            theirs[0].to_plain_array_view::<f32>()?,
+        );
+        for (x, y) in a.iter().zip(b.iter()) {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{x} vs {y}");
+        }
+        Ok(())
+    }
+
+    /// A product whose output rows are not contiguous, and one too small to be worth it, are
+    /// left to tract.
+    #[test]
+    fn other_einsums_are_left_alone() -> TractResult<()> {
+        for (expr, xs, ws) in [
+            ("mk,kn->nm", [60, 40], [40, 60]),
+            ("mk,kn->mn", [4, 6], [6, 4]),
+        ] {
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", f32::fact(xs))?;
+            let wk = model.add_const("w", tensor1(&noise(ws[0] * ws[1], 1)).into_shape(&ws)?)?;
+            let axes: AxesMapping = expr.parse()?;
+            let y = model.wire_node("mm", EinSum::new(axes, f32::datum_type()), &[x, wk])?[0];
+            model.select_output_outlets(&[y])?;
+            assert_eq!(swap_matmuls(&mut model)?, 0, "{expr}");
+        }
+        Ok(())
+    }
+}
