@@ -73,7 +73,8 @@ def infonce_pair(d1, d2, c1, c2, i1, i2, neg1, neg2, temperature, match_conf, co
     b = d2[torch.cat([i2, neg2])]
     P = i1.shape[0]
     sim = a @ b.T / temperature  # [P+n1, P+n2]
-    pos = sim[torch.arange(P), torch.arange(P)]
+    diag = torch.arange(P, device=sim.device)
+    pos = sim[diag, diag]
     loss = -(pos - torch.logsumexp(sim[:P], dim=1)) - (pos - torch.logsumexp(sim[:, :P], dim=0))
     if match_conf:
         conf = 0.5 * (c1[i1] + c2[i2])
@@ -98,10 +99,10 @@ def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
         # pad with negatives: random pixels not among the sampled ones
         n1 = rng.choice(np.setdiff1d(np.arange(HW), m1), min(npad, HW - len(np.unique(m1))), replace=False)
         n2 = rng.choice(np.setdiff1d(np.arange(HW), m2), min(npad, HW - len(np.unique(m2))), replace=False)
-        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.int64))
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.int64), device=d1.device)
         l = infonce_pair(d1[b], d2[b], c1[b], c2[b], t(m1), t(m2), t(n1), t(n2), cfg.temperature,
                          cfg.match_conf, cfg.match_conf_alpha)
-        mdt = torch.as_tensor(md)
+        mdt = torch.as_tensor(md, device=d1.device)
         stat.append(l[~mdt])
         dyn.append(l[mdt])
     zero = d1.new_zeros(())

@@ -91,6 +91,10 @@ def save_ckpt(path, net, opt, step, history, args_dict):
 
 def train(args) -> dict:
     torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
+                          else "cpu" if args.device == "auto" else args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"error: --device {args.device}: CUDA is not available in this torch build / machine")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ds = SynthDataset(args.data)
@@ -104,6 +108,7 @@ def train(args) -> dict:
     for n, p in net.named_parameters():
         if freeze and n.startswith(("patch_embed", "enc_blocks", "enc_norm")):
             p.requires_grad_(False)
+    net.to(device)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
     lcfg = LossConfig(npos=args.npos, dyn_ratio=args.dyn_ratio, temperature=args.temperature,
@@ -115,7 +120,7 @@ def train(args) -> dict:
     if args.resume:
         if not last.is_file():
             raise SystemExit(f"error: --resume but {last} does not exist")
-        ck = torch.load(last, map_location="cpu", weights_only=True)
+        ck = torch.load(last, map_location=device, weights_only=True)
         load_state_dict_into(net, ck["model"])
         opt.load_state_dict(ck["optimizer"])
         start, history = int(ck["step"]), list(ck["history"])
@@ -135,6 +140,7 @@ def train(args) -> dict:
         rng = np.random.default_rng([args.seed, step])
         torch.manual_seed(args.seed * 1_000_003 + step)
         batch = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed)
+        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args.steps, args.lr, args.lr_min, args.warmup)
         pred = net(batch["img1"], batch["img2"])
@@ -192,6 +198,9 @@ def build_parser():
     ap.add_argument("--overfit", action="store_true", help="repeat the first batch (no augmentation): debugging")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is much faster on a loaded machine)")
+    ap.add_argument("--device", default="cpu",
+                    help="torch device: cpu (default), cuda, cuda:N, or auto (cuda when available). "
+                         "Data loading and the correspondence sampling stay on the CPU")
     ap.add_argument("--save-every", type=int, default=500)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--resume", action="store_true")

@@ -129,3 +129,13 @@ def test_overfit_one_pair_learns_matching_and_visibility(data, tmp_path):
     assert acc0 < 0.1 and acc > 0.3 and acc1 > 0.2, (acc0, acc, acc1)
     assert np.mean([x["vis"] for x in h[-5:]]) < 0.7 * 2 * np.log(2), [x["vis"] for x in h]
     assert np.mean([x["match_static"] + x["match_dynamic"] for x in h[-5:]]) < 0.5 * (h[0]["match_static"] + h[0]["match_dynamic"])
+
+
+def test_device_option(data, tmp_path):
+    """--device auto trains on what the machine has (the CPU here, the GPU where one is);
+    a CUDA device on a machine without one is refused up front."""
+    res = train(_args(data, tmp_path / "auto", "--steps", "2", "--device", "auto"))
+    assert len(res["history"]) == 2 and all(np.isfinite(h["total"]) for h in res["history"])
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="CUDA is not available"):
+            train(_args(data, tmp_path / "cuda", "--steps", "1", "--device", "cuda"))

@@ -1,0 +1,75 @@
+//! f32 matrix products on the full network's shapes (768 tokens) and the small model's (192):
+//! our kernel (`pointst3r::runtime::sgemm`) against tract's own plan for the same one-node
+//! model, in the same run. Criterion's "GiB/s" column is not used: read the elements/s as
+//! multiply-adds per second (throughput = m * k * n).
+//!
+//! `cargo bench --bench sgemm -- --warm-up-time 1 --measurement-time 3`
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use pointst3r::runtime::sgemm::swap_matmuls;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::axes::AxesMapping;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+
+fn noise(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_add(12345);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        })
+        .collect()
+}
+
+/// `x [1, m, k] . W [k, n] + b`, as an ONNX Linear reaches tract's codegen.
+fn linear(m: usize, k: usize, n: usize) -> TractResult<TypedModel> {
+    let mut model = TypedModel::default();
+    let x = model.add_source("x", f32::fact([1, m, k]))?;
+    let w = model.add_const("w", tensor1(&noise(k * n, 1)).into_shape(&[k, n])?)?;
+    let b = model.add_const("b", tensor1(&noise(n, 2)).into_shape(&[1, 1, n])?)?;
+    let axes: AxesMapping = "bmk,kn->bmn".parse()?;
+    let y = model.wire_node("mm", EinSum::new(axes, f32::datum_type()), &[x, w])?[0];
+    let z = model.wire_node("add", tract_onnx::tract_core::ops::math::add(), &[y, b])?[0];
+    model.select_output_outlets(&[z])?;
+    Ok(model)
+}
+
+fn bench(cr: &mut Criterion) {
+    let shapes = [
+        (768usize, 1024usize, 4096usize),
+        (768, 4096, 1024),
+        (768, 1024, 3072),
+        (192, 256, 1024),
+        (192, 288, 384),
+    ];
+    let mut g = cr.benchmark_group("sgemm");
+    g.sample_size(10);
+    for &(m, k, n) in &shapes {
+        g.throughput(Throughput::Elements((m * k * n) as u64));
+        let x = tensor1(&noise(m * k, 3)).into_shape(&[1, m, k]).unwrap();
+        let theirs = linear(m, k, n)
+            .unwrap()
+            .into_optimized()
+            .unwrap()
+            .into_runnable()
+            .unwrap();
+        let mut ours = linear(m, k, n).unwrap();
+        let swapped = swap_matmuls(&mut ours).unwrap();
+        let ours = ours.into_optimized().unwrap().into_runnable().unwrap();
+        let id = format!("{m}x{k}x{n}");
+        g.bench_with_input(BenchmarkId::new("tract", &id), &x, |b, x| {
+            b.iter(|| theirs.run(tvec!(x.clone().into_tvalue())).unwrap())
+        });
+        if swapped > 0 {
+            g.bench_with_input(BenchmarkId::new("pointst3r", &id), &x, |b, x| {
+                b.iter(|| ours.run(tvec!(x.clone().into_tvalue())).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
