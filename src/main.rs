@@ -1102,6 +1102,12 @@ fn cmd_report_worker(a: ReportWorkerArgs) -> Result<()> {
 
 fn cmd_report(a: ReportArgs) -> Result<()> {
     use pointst3r::report::{self, BundleRow, Fidelity};
+    if a.latency_frames < 2 {
+        bail!(
+            "--latency-frames {}: needs at least 2 (the first frame is not timed)",
+            a.latency_frames
+        );
+    }
     let outputs = ["report.md", "report.json", "report.svg"].map(|f| a.out.join(f));
     for o in &outputs {
         if o.exists() && !a.force {

@@ -620,27 +620,19 @@ fn plan(op: &EinSum, xs: &[usize], ws: &[usize], os: &[usize]) -> Option<Plan> {
         }
         let shapes = [xs, ws, os];
         let mut at = [None; 3];
-        let mut size = 1;
+        let mut dims = [None; 3];
         for t in 0..3 {
             if let Some(&i) = pos[t].first() {
-                let d = shapes[t][i];
-                if size != 1 && d != 1 && d != size {
-                    return None;
-                }
-                size = size.max(d);
+                dims[t] = Some(shapes[t][i]);
                 at[t] = Some((i, st[t][i]));
             }
         }
+        let size = dims.iter().flatten().copied().max().unwrap_or(1);
         if size == 1 {
             continue;
         }
-        if at.iter().flatten().any(|&(i, _)| {
-            let t = at
-                .iter()
-                .position(|a| a.map(|a| a.0) == Some(i))
-                .unwrap_or(0);
-            shapes[t][i] != size
-        }) {
+        // A size-1 entry against a longer one is a broadcast: not a plain product.
+        if dims.iter().flatten().any(|&d| d != size) {
             return None;
         }
         let dst = match (at[0].is_some(), at[1].is_some(), at[2].is_some()) {
@@ -1119,13 +1111,16 @@ mod tests {
     /// left to tract.
     #[test]
     fn other_einsums_are_left_alone() -> TractResult<()> {
-        for (expr, xs, ws) in [
-            ("mk,kn->nm", [60, 40], [40, 60]),
-            ("mk,kn->mn", [4, 6], [6, 4]),
-        ] {
+        let cases: [(&str, Vec<usize>, Vec<usize>); 3] = [
+            ("mk,kn->nm", vec![60, 40], vec![40, 60]),
+            ("mk,kn->mn", vec![4, 6], vec![6, 4]),
+            ("bmk,bkn->bmn", vec![3, 40, 50], vec![1, 50, 60]), // broadcast batch axis
+        ];
+        for (expr, xs, ws) in cases {
             let mut model = TypedModel::default();
-            let x = model.add_source("x", f32::fact(xs))?;
-            let wk = model.add_const("w", tensor1(&noise(ws[0] * ws[1], 1)).into_shape(&ws)?)?;
+            let x = model.add_source("x", f32::fact(&xs))?;
+            let wlen = ws.iter().product();
+            let wk = model.add_const("w", tensor1(&noise(wlen, 1)).into_shape(&ws)?)?;
             let axes: AxesMapping = expr.parse()?;
             let y = model.wire_node("mm", EinSum::new(axes, f32::datum_type()), &[x, wk])?[0];
             model.select_output_outlets(&[y])?;
