@@ -230,8 +230,8 @@ pub fn sgemm(
     );
     assert!(c0 + (m - 1) * ldc + n <= c.len(), "sgemm: c too short");
     assert!(
-        bias.is_none_or(|v| v.len() == n),
-        "sgemm: bias is not n long"
+        bias.is_none_or(|v| v.len() >= n),
+        "sgemm: bias shorter than n"
     );
     let isa = if isa == Isa::Avx512 && Isa::detect() == Isa::Avx512 {
         Isa::Avx512
@@ -242,18 +242,27 @@ pub fn sgemm(
         for i in 0..m {
             let row = &mut c[c0 + i * ldc..c0 + i * ldc + n];
             match bias {
-                Some(v) => row.copy_from_slice(v),
+                Some(v) => row.copy_from_slice(&v[..n]),
                 None => row.fill(0.0),
             }
         }
         return;
     }
-    // Padded to whole panels so the kernels read NR values per panel.
-    let bias: Option<Vec<f32>> = bias.map(|v| {
-        let mut p = v.to_vec();
-        p.resize(b.panels() * NR, 0.0);
-        p
-    });
+    // The kernels read NR values per panel: a bias not already padded to whole panels (as
+    // `StridedMatMul` stores it at load) is padded here.
+    let padded: Vec<f32>;
+    let bias = match bias {
+        Some(v) if v.len() < b.panels() * NR => {
+            padded = v
+                .iter()
+                .copied()
+                .chain(std::iter::repeat(0.0))
+                .take(b.panels() * NR)
+                .collect();
+            Some(&padded[..])
+        }
+        other => other,
+    };
     for k0 in (0..k).step_by(KC) {
         let kc = KC.min(k - k0);
         let first = k0 == 0;
@@ -272,10 +281,7 @@ pub fn sgemm(
                         rows,
                         cols,
                         first,
-                        bias: bias
-                            .as_deref()
-                            .filter(|_| first)
-                            .map(|v| &v[p * NR..(p + 1) * NR]),
+                        bias: bias.filter(|_| first).map(|v| &v[p * NR..(p + 1) * NR]),
                     };
                     match isa {
                         #[cfg(target_arch = "x86_64")]
@@ -437,7 +443,8 @@ impl Plan {
 pub struct StridedMatMul {
     pub plan: Plan,
     pub weights: Option<Arc<PackedB>>,
-    /// A constant `[n]` added to every output row (a following bias `Add`, fused).
+    /// A constant `[n]` added to every output row (a following bias `Add`, fused), zero-padded
+    /// to whole NR-column panels.
     pub bias: Option<Arc<Vec<f32>>>,
     pub isa: Isa,
 }
@@ -516,11 +523,15 @@ impl EvalOp for StridedMatMul {
                     n: p.n,
                     data: std::mem::take(bbuf),
                 };
+                let w = match &self.weights {
+                    Some(_) => None,
+                    None => Some(plain_f32(&inputs[1], "weights")?),
+                };
                 for (xo, wo, oo) in p.batch_offsets() {
                     let b = match &self.weights {
                         Some(b) => &**b,
                         None => {
-                            let w = plain_f32(&inputs[1], "weights")?;
+                            let w = w.context("StridedMatMul: no weights input")?;
                             ensure!(
                                 wo + (p.k - 1) * p.w.0 + (p.n - 1) * p.w.1 < w.len(),
                                 "weights too short"
@@ -754,7 +765,10 @@ fn fusable_bias(
         return Ok(None);
     }
     let kv = k.try_as_plain_ram().context("bias not in plain memory")?;
-    Ok(Some((Arc::new(kv.as_slice::<f32>()?.to_vec()), add.id)))
+    // Padded to whole NR-column panels once here, so no call pads it again.
+    let mut bias = kv.as_slice::<f32>()?.to_vec();
+    bias.resize(plan.n.div_ceil(NR) * NR, 0.0);
+    Ok(Some((Arc::new(bias), add.id)))
 }
 
 /// Swaps every f32 EinSum [`plan`] accepts for a [`StridedMatMul`] (a constant second
