@@ -1,5 +1,6 @@
 //! The runtime: model bundles, the network's graphs under tract, and the tracker.
 
+pub mod attention;
 pub mod bundle;
 pub mod cpu;
 pub mod net;

@@ -92,6 +92,7 @@ pub fn optimize(model: InferenceModel) -> TractResult<TypedModel> {
         model.declutter()?;
     }
     super::sgemm::swap_matmuls(&mut model)?;
+    super::attention::fuse_attention(&mut model)?;
     model.optimize()?;
     fold_constants(&mut model)?;
     Ok(model)

@@ -39,7 +39,7 @@ pub const MC: usize = 392;
 pub struct PackedB {
     pub k: usize,
     pub n: usize,
-    data: Vec<f32>,
+    pub(crate) data: Vec<f32>,
 }
 
 impl PackedB {
@@ -67,8 +67,17 @@ impl PackedB {
         p
     }
 
+    /// An empty `k x n` packing, for [`PackedB::pack`] to fill.
+    pub(crate) fn empty(k: usize, n: usize) -> PackedB {
+        PackedB {
+            k,
+            n,
+            data: Vec::new(),
+        }
+    }
+
     /// Repacks from `b` (element (kk, j) at `m.off + kk * m.rs + j * m.cs`), reusing the buffer.
-    fn pack(&mut self, b: &[f32], m: Mat) {
+    pub(crate) fn pack(&mut self, b: &[f32], m: Mat) {
         let (k, n) = (self.k, self.n);
         let np = n.div_ceil(NR);
         self.data.clear();
@@ -421,7 +430,7 @@ pub struct Plan {
 
 impl Plan {
     /// Offsets of every batch entry in x, w and the output.
-    fn batch_offsets(&self) -> Vec<(usize, usize, usize)> {
+    pub(crate) fn batch_offsets(&self) -> Vec<(usize, usize, usize)> {
         let mut v = vec![(0, 0, 0)];
         for &(size, sx, sw, so) in &self.batch {
             v = v
