@@ -8,11 +8,13 @@
 //! [`ROWS`] query rows computes the scores, scales them, softmaxes each row and multiplies by
 //! `V` while the block (`ROWS x tokens`, 344 KB at 768 tokens) stays in L2.
 //!
-//! The arithmetic is the unfused graph's, element for element: the same micro-kernel and
-//! K-block order for both products (a row's result does not depend on how rows are blocked),
-//! the scale as one f32 multiply, and tract's own softmax kernels (`ReduceMax`, `Softmax2`,
-//! `MulByScalar`, as tract's `Softmax` runs them on x86). So the fused graph's outputs are
-//! bit-identical to the unfused one's (tested).
+//! The softmax is ours ([`softmax_rows`]): one pass for the row's maximum of the scaled
+//! scores, one that writes `exp(scale * x - max)` in place and sums it (AVX-512, 16 lanes;
+//! tract's x86 softmax kernels are 8-lane AVX2 and take four passes with the scale), and the
+//! division by the sum is applied to the `A V` output row (64 values) instead of the scores
+//! row (768). `exp` is Cody-Waite reduction and a degree-5 polynomial (the coefficients
+//! tract uses), so results agree with the unfused graph to float rounding (tested), not
+//! bit for bit.
 //!
 //! [`fuse_attention`] finds the chain `StridedMatMul (Q K^T) -> [Mul by a scalar constant] ->
 //! Softmax (last axis) -> StridedMatMul (A V)` that [`swap_matmuls`](super::sgemm::swap_matmuls)
@@ -24,7 +26,6 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::math::Mul;
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
-use tract_onnx::tract_core::tract_linalg::routines::Func;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 use super::sgemm::{sgemm, Isa, Mat, PackedB, Plan, StridedMatMul};
@@ -89,10 +90,7 @@ impl EvalOp for FusedAttention {
         let q = plain_f32(&inputs[0], "queries")?;
         let k = plain_f32(&inputs[1], "keys")?;
         let v = plain_f32(&inputs[2], "values")?;
-        let max = Func::ReduceMax.reduce_f32()?;
-        let exp_sum = Func::Softmax2.map_reduce_f32()?;
-        let mul = Func::MulByScalar.ew_f32_param()?;
-        let scale = self.scale.map(f32::from_bits);
+        let scale = self.scale.map_or(1.0, f32::from_bits);
         let n = qk.n;
         let mut y = Tensor::zero::<f32>(&av.out_shape)?;
         {
@@ -105,14 +103,10 @@ impl EvalOp for FusedAttention {
                 kt.data = std::mem::take(kbuf);
                 let mut vp = PackedB::empty(av.k, av.n);
                 vp.data = std::mem::take(vbuf);
-                // tract's softmax kernels treat a row's unaligned head apart, so a row's sums
-                // depend on its address modulo the vector size: each row of the block sits
-                // at the alignment it has in the unfused graph's (64-byte aligned) scores.
-                const LANES: usize = 16;
-                scores.resize(ROWS * n + 2 * LANES, 0.0);
-                let lead = scores.as_ptr().align_offset(LANES * 4).min(LANES);
+                scores.resize(ROWS * n, 0.0);
+                let mut inv = [0f32; ROWS];
                 let entries = qk.batch_offsets().into_iter().zip(av.batch_offsets());
-                for ((qx, kw, so), (_, vw, out)) in entries {
+                for ((qx, kw, _), (_, vw, out)) in entries {
                     ensure!(fits(qx, qk.x, qk.m, qk.k, q.len()), "queries too short");
                     ensure!(fits(kw, qk.w, qk.k, qk.n, k.len()), "keys too short");
                     ensure!(fits(vw, av.w, av.k, av.n, v.len()), "values too short");
@@ -134,22 +128,14 @@ impl EvalOp for FusedAttention {
                     );
                     for r0 in (0..qk.m).step_by(ROWS) {
                         let rows = ROWS.min(qk.m - r0);
-                        let start = lead + (so + r0 * n) % LANES;
-                        let block = &mut scores[start..start + rows * n];
+                        let block = &mut scores[..rows * n];
                         let qm = Mat {
                             off: qx + r0 * qk.x.0,
                             rs: qk.x.0,
                             cs: qk.x.1,
                         };
                         sgemm(self.isa, q, qm, &kt, None, block, (0, n), rows, apack);
-                        for row in block.chunks_mut(n) {
-                            if let Some(s) = scale {
-                                mul.run_with_params(row, s)?;
-                            }
-                            let m = max.run(row)?;
-                            let sum = exp_sum.run_with_params(row, m)?;
-                            mul.run_with_params(row, sum.recip())?;
-                        }
+                        softmax_rows(self.isa, block, n, scale, &mut inv[..rows]);
                         let pm = Mat {
                             off: 0,
                             rs: n,
@@ -157,6 +143,10 @@ impl EvalOp for FusedAttention {
                         };
                         let at = (out + r0 * av.om, av.om);
                         sgemm(self.isa, block, pm, &vp, None, ys, at, rows, apack);
+                        for (r, &f) in inv[..rows].iter().enumerate() {
+                            let o = at.0 + r * av.om;
+                            ys[o..o + av.n].iter_mut().for_each(|y| *y *= f);
+                        }
                     }
                 }
                 *kbuf = kt.data;
@@ -165,6 +155,138 @@ impl EvalOp for FusedAttention {
             })?;
         }
         Ok(tvec!(y.into_tvalue()))
+    }
+}
+
+/// `exp` on `x <= 0` (clamped below at [`EXP_FLOOR`], where it is still a normal float):
+/// Cody-Waite reduction by ln 2 and a degree-5 polynomial on the remainder.
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+const LN2_HI: f32 = 0.693_145_75;
+const LN2_LO: f32 = 1.428_606_8e-6;
+const EXP_POLY: [f32; 6] = [
+    8.297_654e-3,
+    4.191_538_2e-2,
+    1.666_757_5e-1,
+    4.999_889_5e-1,
+    9.999_997e-1,
+    1.000_000_1,
+];
+const EXP_FLOOR: f32 = -87.0;
+/// Lanes of the vector kernel (the scalar reference sums in the same 16 lanes).
+const LANES: usize = 16;
+
+/// The scalar reference of the vector `exp`, operation for operation.
+fn exp_scalar(x: f32) -> f32 {
+    let x = x.max(EXP_FLOOR);
+    let kf = (x * LOG2E).round_ties_even();
+    let r = (-kf).mul_add(LN2_HI, x);
+    let r = (-kf).mul_add(LN2_LO, r);
+    let q = EXP_POLY[1..]
+        .iter()
+        .fold(EXP_POLY[0], |q, &c| q.mul_add(r, c));
+    q * 2f32.powi(kf as i32)
+}
+
+/// Softmax of `scale * x` along each `n`-long row of `block`, unnormalised: each row becomes
+/// `exp(scale * x - max)` and `inv[row]` gets the reciprocal of its sum.
+fn softmax_rows(isa: Isa, block: &mut [f32], n: usize, scale: f32, inv: &mut [f32]) {
+    assert_eq!(
+        block.len(),
+        n * inv.len(),
+        "softmax_rows: block is not rows x n"
+    );
+    for (row, inv) in block.chunks_exact_mut(n).zip(inv.iter_mut()) {
+        let sum = match isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Isa::Avx512` is only set where AVX-512F was detected (sgemm's
+            // `swap_matmuls`, and tests that check `Isa::detect` first).
+            Isa::Avx512 => unsafe { softmax512::row(row, scale) },
+            _ => softmax_row_scalar(row, scale),
+        };
+        *inv = sum.recip();
+    }
+}
+
+/// The scalar reference of one row: the maximum, then `exp` written back and summed in 16
+/// lane sums (element i into lane i % 16), added up lane by lane.
+fn softmax_row_scalar(row: &mut [f32], scale: f32) -> f32 {
+    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x * scale));
+    let mut lanes = [0f32; LANES];
+    for (i, x) in row.iter_mut().enumerate() {
+        *x = exp_scalar(*x * scale - max);
+        lanes[i % LANES] += *x;
+    }
+    lanes.iter().fold(0.0, |s, &l| s + l)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod softmax512 {
+    use super::{EXP_FLOOR, EXP_POLY, LANES, LN2_HI, LN2_LO, LOG2E};
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn exp16(x: __m512) -> __m512 {
+        let x = _mm512_max_ps(x, _mm512_set1_ps(EXP_FLOOR));
+        let kf = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(x, _mm512_set1_ps(LOG2E)),
+        );
+        let r = _mm512_fnmadd_ps(kf, _mm512_set1_ps(LN2_HI), x);
+        let r = _mm512_fnmadd_ps(kf, _mm512_set1_ps(LN2_LO), r);
+        let mut q = _mm512_set1_ps(EXP_POLY[0]);
+        for &c in &EXP_POLY[1..] {
+            q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(c));
+        }
+        _mm512_scalef_ps(q, kf)
+    }
+
+    /// One row of [`super::softmax_row_scalar`], 16 lanes at a time (masked tail).
+    ///
+    /// # Safety
+    /// AVX-512F must be available.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn row(row: &mut [f32], scale: f32) -> f32 {
+        let n = row.len();
+        let p = row.as_mut_ptr();
+        let vs = _mm512_set1_ps(scale);
+        let tail = n % LANES;
+        let tmask: __mmask16 = ((1u32 << tail) - 1) as u16;
+        let full = n - tail;
+        let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut i = 0;
+        // SAFETY (every raw access below): i + 16 <= full <= n for the full vectors; the
+        // tail's masked lanes are neither read nor written.
+        while i < full {
+            let x = unsafe { _mm512_loadu_ps(p.add(i)) };
+            vmax = _mm512_max_ps(vmax, _mm512_mul_ps(x, vs));
+            i += LANES;
+        }
+        if tail > 0 {
+            let x = unsafe { _mm512_maskz_loadu_ps(tmask, p.add(full)) };
+            let y = _mm512_mul_ps(x, vs);
+            vmax = _mm512_mask_max_ps(vmax, tmask, vmax, y);
+        }
+        let max = _mm512_reduce_max_ps(vmax);
+        let vm = _mm512_set1_ps(max);
+        let mut acc = _mm512_setzero_ps();
+        i = 0;
+        while i < full {
+            let x = unsafe { _mm512_loadu_ps(p.add(i)) };
+            let e = exp16(_mm512_sub_ps(_mm512_mul_ps(x, vs), vm));
+            unsafe { _mm512_storeu_ps(p.add(i), e) };
+            acc = _mm512_add_ps(acc, e);
+            i += LANES;
+        }
+        if tail > 0 {
+            let x = unsafe { _mm512_maskz_loadu_ps(tmask, p.add(full)) };
+            let e = exp16(_mm512_sub_ps(_mm512_mul_ps(x, vs), vm));
+            unsafe { _mm512_mask_storeu_ps(p.add(full), tmask, e) };
+            acc = _mm512_mask_add_ps(acc, tmask, acc, e);
+        }
+        let mut lanes = [0f32; LANES];
+        // SAFETY: `lanes` holds 16 floats.
+        unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
+        lanes.iter().fold(0.0, |s, &l| s + l)
     }
 }
 
@@ -195,10 +317,12 @@ fn sole_reader(model: &TypedModel, outlet: OutletId) -> TractResult<Option<(usiz
     if model.output_outlets()?.contains(&outlet) {
         return Ok(None);
     }
-    Ok(match &*model.nodes[outlet.node].outputs[outlet.slot].successors {
-        [s] => Some((s.node, s.slot)),
-        _ => None,
-    })
+    Ok(
+        match &*model.nodes[outlet.node].outputs[outlet.slot].successors {
+            [s] => Some((s.node, s.slot)),
+            _ => None,
+        },
+    )
 }
 
 /// A per-call (no constant weights, no bias) product's plan.
@@ -277,7 +401,10 @@ fn chain(
         && a.k == p.n
         && p.om == p.n
         && a.x == (p.om, 1)
-        && p.batch_offsets().iter().map(|e| e.2).eq(a.batch_offsets().iter().map(|e| e.0));
+        && p.batch_offsets()
+            .iter()
+            .map(|e| e.2)
+            .eq(a.batch_offsets().iter().map(|e| e.0));
     if !same_layout || qk.isa != av.isa {
         return Ok(None);
     }
@@ -287,7 +414,11 @@ fn chain(
         scale,
         isa: qk.isa,
     };
-    Ok(Some((op, [node.inputs[0], node.inputs[1], av_node.inputs[1]], avn)))
+    Ok(Some((
+        op,
+        [node.inputs[0], node.inputs[1], av_node.inputs[1]],
+        avn,
+    )))
 }
 
 /// Swaps every attention chain (see the module doc) for a [`FusedAttention`]. Run after
@@ -403,7 +534,14 @@ mod tests {
                 fused = fuse_attention(&mut m)?;
             }
             let out = m.into_optimized()?.into_runnable()?.run(inputs(c))?;
-            Ok((out[0].to_plain_array_view::<f32>()?.iter().copied().collect(), fused))
+            Ok((
+                out[0]
+                    .to_plain_array_view::<f32>()?
+                    .iter()
+                    .copied()
+                    .collect(),
+                fused,
+            ))
         };
         let tract = run(model(c)?, false)?.0;
         let mut unfused = model(c)?;
@@ -428,7 +566,7 @@ mod tests {
     }
 
     #[test]
-    fn fused_equals_unfused_bit_for_bit_and_tract_closely() -> TractResult<()> {
+    fn fused_matches_unfused_and_tract() -> TractResult<()> {
         if Isa::detect() != Isa::Avx512 {
             eprintln!("no AVX-512 here: swap_matmuls keeps tract's kernels, nothing to fuse");
             return Ok(());
@@ -460,25 +598,69 @@ mod tests {
             let ([tract, unfused, fused], n) = run3(c)?;
             assert_eq!(n, 1, "case {i}: the chain was not fused");
             assert_eq!(unfused.len(), fused.len());
-            let same = unfused
-                .iter()
-                .zip(&fused)
-                .all(|(a, b)| a.to_bits() == b.to_bits());
-            let d = unfused
-                .iter()
-                .zip(&fused)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
-            assert!(same, "case {i}: fused differs from unfused by up to {d}");
-            let f = &fused;
-            let worst = tract
-                .iter()
-                .zip(f)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
-            assert!(worst < 1e-5, "case {i}: {worst} from tract");
+            let worst = |a: &[f32]| {
+                a.iter()
+                    .zip(&fused)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max)
+            };
+            // Outputs are averages of values in [-2, 2]: float rounding is ~1e-7.
+            let (u, t) = (worst(&unfused), worst(&tract));
+            assert!(u < 2e-6, "case {i}: {u} from our unfused products");
+            assert!(t < 2e-6, "case {i}: {t} from tract");
         }
         Ok(())
+    }
+
+    #[test]
+    fn exp_is_accurate() {
+        let mut worst = 0f64;
+        for i in 0..=870_000 {
+            let x = -(i as f32) * 1e-4;
+            let want = (x as f64).exp();
+            let got = exp_scalar(x) as f64;
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 4e-7, "relative error {worst}");
+        // Below the floor: exp(-87), not zero, not a denormal.
+        assert_eq!(exp_scalar(-1000.0), exp_scalar(EXP_FLOOR));
+        assert!(exp_scalar(f32::NEG_INFINITY).is_normal());
+    }
+
+    #[test]
+    fn softmax_avx512_matches_scalar() {
+        if Isa::detect() != Isa::Avx512 {
+            eprintln!("no AVX-512 here: nothing to compare");
+            return;
+        }
+        for &n in &[1usize, 7, 15, 16, 17, 130, 768] {
+            for &scale in &[0.125f32, 1.0, -0.5] {
+                let rows = 3;
+                // Spreads wide enough that exp's floor is reached.
+                let x: Vec<f32> = noise(rows * n, n as u64).iter().map(|v| v * 60.0).collect();
+                let (mut a, mut b) = (x.clone(), x.clone());
+                let (mut ia, mut ib) = ([0f32; 3], [0f32; 3]);
+                softmax_rows(Isa::Avx512, &mut a, n, scale, &mut ia);
+                softmax_rows(Isa::Scalar, &mut b, n, scale, &mut ib);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&a), bits(&b), "n {n} scale {scale}: exp differs");
+                assert_eq!(bits(&ia), bits(&ib), "n {n} scale {scale}: sums differ");
+                // And it is a softmax: rows sum to one once scaled, against f64.
+                for (r, row) in a.chunks(n).enumerate() {
+                    let xs = &x[r * n..(r + 1) * n];
+                    let m = xs
+                        .iter()
+                        .map(|&v| (v * scale) as f64)
+                        .fold(f64::MIN, f64::max);
+                    let z: f64 = xs.iter().map(|&v| ((v * scale) as f64 - m).exp()).sum();
+                    for (&p, &v) in row.iter().zip(xs) {
+                        let want = ((v * scale) as f64 - m).exp() / z;
+                        let got = p as f64 * ia[r] as f64;
+                        assert!((got - want).abs() < 1e-6, "n {n}: {got} vs {want}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
