@@ -143,7 +143,19 @@ fn pack_a(
     out.resize(panels * kc * MR, 0.0);
     for p in 0..panels {
         let base = p * kc * MR;
-        for r in 0..MR.min(mc - p * MR) {
+        let rows = MR.min(mc - p * MR);
+        if am.cs == 1 && rows == MR {
+            // Row slices once, then k outer: each step writes MR contiguous values.
+            let start = |r: usize| am.off + (m0 + p * MR + r) * am.rs + k0;
+            let src: [&[f32]; MR] = std::array::from_fn(|r| &a[start(r)..start(r) + kc]);
+            for (kk, dst) in out[base..base + kc * MR].chunks_exact_mut(MR).enumerate() {
+                for (d, s) in dst.iter_mut().zip(&src) {
+                    *d = s[kk];
+                }
+            }
+            continue;
+        }
+        for r in 0..rows {
             let row = am.off + (m0 + p * MR + r) * am.rs + k0 * am.cs;
             if am.cs == 1 {
                 for (kk, &v) in a[row..row + kc].iter().enumerate() {
