@@ -3,13 +3,21 @@
 //! model, in the same run. Criterion's "GiB/s" column is not used: read the elements/s as
 //! multiply-adds per second (throughput = m * k * n).
 //!
+//! Group `attention`: one attention block's heads (`softmax(Q K^T / 8) V`, 64-wide heads, the
+//! decoder's 12 and the small model's 2 at 192 tokens) three ways: tract alone, our products
+//! unfused, and fused (`pointst3r::runtime::attention`). Elements/s are multiply-adds of the
+//! two products.
+//!
 //! `cargo bench --bench sgemm -- --warm-up-time 1 --measurement-time 3`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use pointst3r::runtime::attention::fuse_attention;
 use pointst3r::runtime::sgemm::swap_matmuls;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::axes::AxesMapping;
 use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::math;
+use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 fn noise(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed.wrapping_add(12345);
@@ -71,5 +79,59 @@ fn bench(cr: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+/// One attention block as the network's graph has it after declutter: q, k, v `[t, h, d]`.
+fn attention(t: usize, h: usize, d: usize) -> TractResult<TypedModel> {
+    let mut m = TypedModel::default();
+    let fact = f32::fact([t, h, d]);
+    let q = m.add_source("q", fact.clone())?;
+    let k = m.add_source("k", fact.clone())?;
+    let v = m.add_source("v", fact)?;
+    let qk: AxesMapping = "mhd,thd->hmt".parse()?;
+    let s = m.wire_node("qk", EinSum::new(qk, f32::datum_type()), &[q, k])?[0];
+    let c = m.add_const("c", tensor3(&[[[1.0 / (d as f32).sqrt()]]]))?;
+    let s = m.wire_node("scale", math::mul(), &[s, c])?[0];
+    let sm = Softmax::new(tvec![2], None, SoftmaxKind::Softmax);
+    let p = m.wire_node("softmax", sm, &[s])?[0];
+    let av: AxesMapping = "hmt,thd->mhd".parse()?;
+    let y = m.wire_node("av", EinSum::new(av, f32::datum_type()), &[p, v])?[0];
+    m.select_output_outlets(&[y])?;
+    Ok(m)
+}
+
+fn bench_attention(cr: &mut Criterion) {
+    let mut g = cr.benchmark_group("attention");
+    g.sample_size(10);
+    for &(t, h, d) in &[(768usize, 12usize, 64usize), (192, 2, 64)] {
+        g.throughput(Throughput::Elements((2 * h * t * t * d) as u64));
+        let x = |seed| {
+            tensor1(&noise(t * h * d, seed))
+                .into_shape(&[t, h, d])
+                .unwrap()
+                .into_tvalue()
+        };
+        let inputs = tvec![x(4), x(5), x(6)];
+        let id = format!("{t}x{h}x{d}");
+        let plans = [
+            ("tract", false, false),
+            ("ours-unfused", true, false),
+            ("ours-fused", true, true),
+        ];
+        for (name, swap, fuse) in plans {
+            let mut m = attention(t, h, d).unwrap();
+            if swap && swap_matmuls(&mut m).unwrap() == 0 {
+                continue;
+            }
+            if fuse && fuse_attention(&mut m).unwrap() == 0 {
+                continue;
+            }
+            let plan = m.into_optimized().unwrap().into_runnable().unwrap();
+            g.bench_with_input(BenchmarkId::new(name, &id), &inputs, |b, i| {
+                b.iter(|| plan.run(i.clone()).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_attention);
 criterion_main!(benches);

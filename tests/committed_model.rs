@@ -110,3 +110,43 @@ fn committed_model_matches_pytorch() {
     );
     assert_eq!(vis_same, total);
 }
+
+/// On AVX-512 CPUs every attention block of the committed bundles runs as one fused op
+/// (`src/runtime/attention.rs`; the full-size network's speed depends on it): `enc_depth` in
+/// the encoder, self- and cross-attention of both decoders (`4 x dec_depth`) in the decoder.
+/// Elsewhere (or with `POINTST3R_TRACT_MATMUL` / `POINTST3R_UNFUSED_ATTENTION` set) nothing is.
+#[test]
+fn every_attention_block_is_fused() {
+    use pointst3r::runtime::sgemm::Isa;
+    for name in [
+        "pointst3r-small",
+        "pointst3r-small-fp16",
+        "pointst3r-small-int8",
+    ] {
+        let dir = root().join("models").join(name);
+        let manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("model.json")).unwrap())
+                .unwrap();
+        let depth = |k: &str| manifest["config"][k].as_u64().unwrap() as usize;
+        let bundle = Bundle::open(&dir).unwrap();
+        let net = Network::load(&bundle).unwrap();
+        let kernels = net.kernels();
+        let fused = |graph: &str| {
+            kernels
+                .iter()
+                .find(|(g, _)| *g == graph)
+                .map_or(0, |(_, k)| {
+                    k.get("pointst3r.FusedAttention").copied().unwrap_or(0)
+                })
+        };
+        let off = |v: &str| std::env::var_os(v).is_some_and(|v| v != "0");
+        let on = !off("POINTST3R_TRACT_MATMUL") && !off("POINTST3R_UNFUSED_ATTENTION");
+        let (enc, dec) = if Isa::detect() == Isa::Avx512 && on {
+            (depth("enc_depth"), 4 * depth("dec_depth"))
+        } else {
+            (0, 0)
+        };
+        assert_eq!(fused("encoder"), enc, "{name}: {kernels:?}");
+        assert_eq!(fused("decoder"), dec, "{name}: {kernels:?}");
+    }
+}
