@@ -99,7 +99,10 @@ fn measure(preset: &str, n: usize) -> Result<()> {
         (0, 0, 0, 0, 0, 0, 0);
     for i in 0..ds.len() {
         let v = ds.video(i)?;
-        let dy = v.dynamic.as_ref().context("synthetic video without dynamic labels")?;
+        let dy = v
+            .dynamic
+            .as_ref()
+            .context("synthetic video without dynamic labels")?;
         tracks += v.num_tracks();
         dynamic += dy.iter().filter(|&&d| d).count();
         for (r, row) in v.occluded.outer_iter().enumerate() {
