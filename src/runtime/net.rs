@@ -62,7 +62,8 @@ pub struct LoadOptions {
     pub pointmap: bool,
 }
 
-/// The decoder's outputs for one pair, in the order of the bundle's `graphs.decoder.outputs`.
+/// The decoder's outputs for one pair: those the runtime reads (see [`Network::load_with`]),
+/// in the order of the bundle's `graphs.decoder.outputs`.
 pub struct PairOutputs {
     values: TVec<TValue>,
     index: Arc<DecoderIndex>,
@@ -163,7 +164,9 @@ fn plan_kernels(plan: &Plan) -> std::collections::BTreeMap<String, usize> {
     m
 }
 
-fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
+/// Loads and optimises one graph; with `outputs`, only those outputs (by name, in that
+/// order) stay, and whatever only the others need is cut from the plan.
+fn load_plan(path: &Path, inputs: &[Vec<usize>], outputs: Option<&[&str]>) -> Result<Plan> {
     tract_settings();
     let mut model = tract_onnx::onnx()
         .model_for_path(path)
@@ -172,6 +175,19 @@ fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
         model = model
             .with_input_fact(i, f32::fact(shape.clone()).into())
             .map_err(|e| tract_err(path, "bad input", e))?;
+    }
+    if let Some(names) = outputs {
+        let outlets = names
+            .iter()
+            .map(|n| {
+                model
+                    .find_outlet_label(n)
+                    .ok_or_else(|| Error::format(path, format!("no output named `{n}`")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        model
+            .select_output_outlets(&outlets)
+            .map_err(|e| tract_err(path, "cannot select outputs", e))?;
     }
     super::optimize::optimize(model)
         .map_err(|e| tract_err(path, "cannot optimise graph", e))?
@@ -199,7 +215,7 @@ impl Network {
             Ok((bundle.dir().join(&spec.file), spec))
         };
         let (epath, espec) = graph("encoder")?;
-        let encoder = load_plan(&epath, &[espec.inputs[0].shape.clone()])?;
+        let encoder = load_plan(&epath, &[espec.inputs[0].shape.clone()], None)?;
         let (dpath, dspec) = graph("decoder")?;
         let dec_inputs: Vec<Vec<usize>> = dspec.inputs.iter().map(|t| t.shape.clone()).collect();
         let tokens_shape = &espec.outputs[0].shape;
@@ -210,9 +226,28 @@ impl Network {
                 format!("{dec_inputs:?}, expected two inputs shaped like the encoder's output {tokens_shape:?}"),
             ));
         }
-        let decoder = load_plan(&dpath, &dec_inputs)?;
-        let pos = |name: &str| dspec.outputs.iter().position(|t| t.name == name);
+        // The decoder outputs the runtime reads: both descriptor maps, the query view's
+        // visibility, and the DPT hook maps when the pointmap graph is loaded. The others
+        // (descriptor confidences, the target view's visibility: its head costs ~4 % of the
+        // decoder) are cut from the plan.
+        let read: Vec<&str> = dspec
+            .outputs
+            .iter()
+            .map(|t| t.name.as_str())
+            .filter(|n| {
+                matches!(*n, "desc1" | "desc2" | "vis1")
+                    || (opts.pointmap && matches!(*n, "hooks1" | "hooks2"))
+            })
+            .collect();
+        let decoder = load_plan(&dpath, &dec_inputs, Some(&read))?;
+        let pos = |name: &str| read.iter().position(|n| *n == name);
         let desc1 = pos("desc1").expect("validated by Bundle::open");
+        let desc1_shape = &dspec
+            .outputs
+            .iter()
+            .find(|t| t.name == "desc1")
+            .expect("validated by Bundle::open")
+            .shape;
         let mut pmpath = bundle.dir().join("pointmap.onnx");
         let pointmap = if opts.pointmap {
             let (path, pspec) = graph("pointmap")?;
@@ -235,7 +270,7 @@ impl Network {
                 ));
             }
             let shapes: Vec<Vec<usize>> = pspec.inputs.iter().map(|t| t.shape.clone()).collect();
-            Some(load_plan(&pmpath, &shapes)?)
+            Some(load_plan(&pmpath, &shapes, None)?)
         } else {
             None
         };
@@ -245,8 +280,7 @@ impl Network {
             vis1: pos("vis1"),
             hooks1: pos("hooks1"),
             hooks2: pos("hooks2"),
-            planar: dspec.outputs[desc1].shape[1] == m.desc_dim
-                && dspec.outputs[desc1].shape[3] != m.desc_dim,
+            planar: desc1_shape[1] == m.desc_dim && desc1_shape[3] != m.desc_dim,
         };
         Ok(Network {
             bundle: bundle.clone(),
@@ -428,4 +462,56 @@ fn check_f32(path: &Path, values: &TVec<TValue>) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The decoder plan keeps only the outputs the runtime reads (no descriptor confidences,
+    /// no target-view visibility; hook maps only with the pointmap graph), and those equal the
+    /// full graph's bit for bit.
+    #[test]
+    fn decoder_keeps_only_the_outputs_read() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/pointst3r-small");
+        let bundle = Bundle::open(&dir).unwrap();
+        let net = Network::load(&bundle).unwrap();
+        let frame = |seed: u32| {
+            let (w, h) = net.input_size();
+            RgbImage::from_fn(w, h, |x, y| {
+                let v = (x * 7 + y * 13 + seed * 31) % 251;
+                image::Rgb([v as u8, (v * 3 % 256) as u8, (255 - v) as u8])
+            })
+        };
+        let (a, b) = (
+            net.encode(&frame(1)).unwrap(),
+            net.encode(&frame(2)).unwrap(),
+        );
+        let out = net.decode(&a, &b).unwrap();
+        assert_eq!(out.values.len(), 3, "desc1, desc2, vis1");
+        assert!(net.index.hooks1.is_none() && net.index.hooks2.is_none());
+
+        let with_pointmap = Network::load_with(&bundle, LoadOptions { pointmap: true }).unwrap();
+        let out3 = with_pointmap.decode(&a, &b).unwrap();
+        assert_eq!(out3.values.len(), 5, "desc1, desc2, vis1, hooks1, hooks2");
+
+        let dspec = &bundle.manifest().graphs["decoder"];
+        let shapes: Vec<Vec<usize>> = dspec.inputs.iter().map(|t| t.shape.clone()).collect();
+        let full = load_plan(&dir.join(&dspec.file), &shapes, None).unwrap();
+        let all = full.run(tvec!(a.0.clone(), b.0.clone())).unwrap();
+        assert_eq!(all.len(), dspec.outputs.len());
+        let by_name = |name: &str| {
+            let i = dspec.outputs.iter().position(|t| t.name == name).unwrap();
+            all[i]
+                .to_plain_array_view::<f32>()
+                .unwrap()
+                .iter()
+                .copied()
+                .collect::<Vec<f32>>()
+        };
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(out.desc1()), bits(&by_name("desc1")));
+        assert_eq!(bits(out.desc2()), bits(&by_name("desc2")));
+        assert_eq!(bits(out.vis1().unwrap()), bits(&by_name("vis1")));
+    }
 }
