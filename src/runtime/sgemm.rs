@@ -51,11 +51,7 @@ impl PackedB {
             "PackedB::new: {} values for {k} x {n}",
             b.len()
         );
-        let mut p = PackedB {
-            k,
-            n,
-            data: Vec::new(),
-        };
+        let mut p = PackedB::empty(k, n);
         p.pack(
             b,
             Mat {
@@ -838,11 +834,7 @@ pub fn swap_matmuls(model: &mut TypedModel) -> TractResult<usize> {
                     let wv = w
                         .try_as_plain_ram()
                         .context("constant weight not in plain memory")?;
-                    let mut b = PackedB {
-                        k: plan.k,
-                        n: plan.n,
-                        data: Vec::new(),
-                    };
+                    let mut b = PackedB::empty(plan.k, plan.n);
                     b.pack(
                         wv.as_slice::<f32>()?,
                         Mat {
