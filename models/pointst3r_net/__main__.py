@@ -1,4 +1,4 @@
-"""python -m pointst3r_net {export,train,evaluate,track,golden,flops} ..."""
+"""python -m pointst3r_net {export,train,evaluate,track,golden,flops,pack,import-bundle} ..."""
 import sys
 
 
@@ -10,14 +10,16 @@ def main():
         "flops": "pointst3r_net.flops",
         "evaluate": "pointst3r_net.evaluate",
         "track": "pointst3r_net.track_dataset",
+        "pack": "pointst3r_net.data:pack_main",
+        "import-bundle": "pointst3r_net.onnx_import",
     }
     if len(sys.argv) < 2 or sys.argv[1] not in cmds:
         print("usage: python -m pointst3r_net {" + ",".join(cmds) + "} [args]  (-h after a command for help)")
         sys.exit(2)
     import importlib
 
-    mod = importlib.import_module(cmds[sys.argv[1]])
-    mod.main(sys.argv[2:])
+    name, _, fn = cmds[sys.argv[1]].partition(":")
+    getattr(importlib.import_module(name), fn or "main")(sys.argv[2:])
 
 
 if __name__ == "__main__":

@@ -31,9 +31,18 @@ CORRESPONDENCE_ABSOLUTE = 0.01
 REQUIRED_KEYS = ("intrinsics", "extrinsics_w2c", "depth", "object_id", "object_poses")
 
 
+PACK_FORMAT = "pointst3r-synth-packed"
+
+
 class SynthDataset:
-    def __init__(self, root):
+    """A pointst3r-synth dataset. With `packed` (a folder written by `pack_dataset`) frames,
+    depth and object ids are read from uncompressed, memory-mapped .npy files instead of
+    decoding two PNGs and a whole video's compressed annotations for every training pair
+    (measured: 45 % of a 128x96 training step before packing)."""
+
+    def __init__(self, root, packed=None):
         self.root = Path(root)
+        self.packed = Path(packed) if packed else None
         meta_path = self.root / "dataset.json"
         if not meta_path.is_file():
             raise DataError(f"{meta_path}: missing (not a pointst3r-synth dataset)")
@@ -60,8 +69,33 @@ class SynthDataset:
         self.occ_abs = float(occ.get("absolute", 1e-4))
         self.width, self.height, self.frames = int(meta["width"]), int(meta["height"]), int(meta["frames"])
         self._cache: dict = {}
+        if self.packed is not None:
+            pm = self.packed / "pack.json"
+            if not pm.is_file():
+                raise DataError(f"{pm}: missing (not a packed dataset: run `python -m pointst3r_net pack`)")
+            info = json.loads(pm.read_text())
+            if info.get("format") != PACK_FORMAT:
+                raise DataError(f"{pm}: field 'format' is {info.get('format')!r}, expected {PACK_FORMAT!r}")
+            if info.get("dataset") != meta:
+                raise DataError(f"{pm}: field 'dataset' differs from {meta_path}: packed from another dataset")
+
+    def _packed_annotations(self, vid: str) -> dict:
+        d = self.packed / vid
+        try:
+            z = np.load(d / "small.npz")
+            a = {k: z[k] for k in ("intrinsics", "extrinsics_w2c", "object_poses")}
+            a["depth"] = np.load(d / "depth.npy", mmap_mode="r")
+            a["object_id"] = np.load(d / "object_id.npy", mmap_mode="r")
+            a["frames"] = np.load(d / "frames.npy", mmap_mode="r")
+        except (OSError, KeyError, ValueError) as e:
+            raise DataError(f"{d}: unreadable packed video ({e})") from e
+        return a
 
     def annotations(self, vid: str) -> dict:
+        if self.packed is not None:
+            if vid not in self._cache:
+                self._cache[vid] = self._packed_annotations(vid)
+            return self._cache[vid]
         if vid not in self._cache:
             p = self.root / vid / "annotations.npz"
             if not p.is_file():
@@ -81,6 +115,11 @@ class SynthDataset:
         return self._cache[vid]
 
     def frame(self, vid: str, t: int) -> np.ndarray:
+        if self.packed is not None:
+            f = self.annotations(vid)["frames"]
+            if not 0 <= t < f.shape[0]:
+                raise DataError(f"{self.packed / vid}: frame {t} out of range ({f.shape[0]} frames)")
+            return np.asarray(f[t])
         p = self.root / vid / "frames" / f"{t:05d}.png"
         if not p.is_file():
             raise DataError(f"{p}: missing")
@@ -203,10 +242,17 @@ def feasible_strides(strides, T: int) -> list:
     return sorted(set(int(round(x)) for x in np.linspace(1, T - 1, 9)))
 
 
-def sample_pair(rng: np.random.Generator, T: int, strides) -> tuple[int, int]:
-    """Temporal stride with probability growing linearly with the stride."""
+def sample_pair(rng: np.random.Generator, T: int, strides, weights: str = "linear") -> tuple[int, int]:
+    """Temporal stride with probability growing linearly with the stride (`linear`) or the same
+    for every stride (`uniform`)."""
     s = np.array(feasible_strides(strides, T), dtype=np.float64)
-    stride = int(rng.choice(s, p=s / s.sum()))
+    if weights == "linear":
+        p = s / s.sum()
+    elif weights == "uniform":
+        p = np.full(len(s), 1.0 / len(s))
+    else:
+        raise ValueError(f"stride weights must be 'linear' or 'uniform', got {weights!r}")
+    stride = int(rng.choice(s, p=p))
     i = int(rng.integers(0, T - stride))
     j = i + stride
     if rng.random() < 0.5:
@@ -241,17 +287,42 @@ def color_jitter(rng, rgb: np.ndarray) -> np.ndarray:
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
-def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=None, ij=None) -> dict:
+def crop_window(rng, box, out_w, out_h, crop_w, crop_h):
+    """A crop_w x crop_h window (model pixels) at the model's scale inside `box`, the region of
+    the frame a full-size view would show (resized to out_w x out_h): -> source-pixel box."""
+    x0, y0, x1, y1 = box
+    sx, sy = (x1 - x0) / out_w, (y1 - y0) / out_h
+    cw, ch = crop_w * sx, crop_h * sy
+    cx0 = x0 + rng.uniform(0, (x1 - x0) - cw)
+    cy0 = y0 + rng.uniform(0, (y1 - y0) - ch)
+    return (cx0, cy0, cx0 + cw, cy0 + ch)
+
+
+def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=None, ij=None, crop=None,
+              stride_weights="linear") -> dict:
+    """One training pair at out_w x out_h, or with crop=(cw, ch) a cw x ch window at the same
+    scale, over the same region of both frames (the token grid shrinks; RoPE is relative)."""
     vid = vid if vid is not None else ds.videos[int(rng.integers(len(ds.videos)))]
     a = ds.annotations(vid)
     T = a["depth"].shape[0]
-    i, j = ij if ij is not None else sample_pair(rng, T, strides)
+    i, j = ij if ij is not None else sample_pair(rng, T, strides, stride_weights)
     views = []
+    shared = None
     for t in (i, j):
         rgb = ds.frame(vid, t)
         H, W = rgb.shape[:2]
         if a["depth"].shape[1:] != (H, W):
             raise DataError(f"{ds.root / vid}: frame {t} is {W}x{H} but depth is {a['depth'].shape[2]}x{a['depth'].shape[1]}")
+        if crop is not None:
+            if shared is None:
+                shared = crop_window(rng, random_box(rng, W, H, out_w, out_h, augment), out_w, out_h, *crop)
+            box = shared
+            v = make_view(rgb, a["depth"][t], a["object_id"][t], a["intrinsics"][t], a["extrinsics_w2c"][t],
+                          a["object_poses"][t], box, crop[0], crop[1])
+            if augment:
+                v.rgb = color_jitter(rng, v.rgb)
+            views.append(v)
+            continue
         box = random_box(rng, W, H, out_w, out_h, augment)
         v = make_view(rgb, a["depth"][t], a["object_id"][t], a["intrinsics"][t], a["extrinsics_w2c"][t],
                       a["object_poses"][t], box, out_w, out_h)
@@ -263,3 +334,60 @@ def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=No
     tg["img2"] = views[1].rgb
     tg["meta"] = (vid, i, j)
     return tg
+
+
+def pack_dataset(root, out, progress=True) -> int:
+    """Writes `out`: per video frames.npy uint8 [T,H,W,3], depth.npy float16 [T,H,W],
+    object_id.npy uint8 [T,H,W] (uncompressed, for mmap) and small.npz (intrinsics,
+    extrinsics, poses), plus pack.json recording the source dataset.json. Videos already packed
+    are kept (a re-run resumes); each video is written to a temporary folder and renamed.
+    -> number of videos packed by this call."""
+    import os
+    import shutil
+
+    ds = SynthDataset(root)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pm = out / "pack.json"
+    if pm.exists():
+        info = json.loads(pm.read_text())
+        if info.get("dataset") != ds.meta:
+            raise DataError(f"{pm}: packed from another dataset than {ds.root}; use another --out")
+    tmp = pm.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"format": PACK_FORMAT, "version": 1, "source": str(ds.root), "dataset": ds.meta}))
+    os.replace(tmp, pm)
+    n = 0
+    for k, vid in enumerate(ds.videos):
+        dst = out / vid
+        if (dst / "small.npz").is_file():
+            continue
+        a = ds.annotations(vid)
+        T = a["depth"].shape[0]
+        frames = np.stack([ds.frame(vid, t) for t in range(T)])
+        z = np.load(ds.root / vid / "annotations.npz")
+        work = out / f".{vid}.tmp"
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir()
+        np.save(work / "frames.npy", frames)
+        np.save(work / "depth.npy", z["depth"].astype(np.float16))
+        np.save(work / "object_id.npy", z["object_id"].astype(np.uint8))
+        np.savez(work / "small.npz", intrinsics=a["intrinsics"], extrinsics_w2c=a["extrinsics_w2c"],
+                 object_poses=a["object_poses"])
+        shutil.rmtree(dst, ignore_errors=True)
+        os.replace(work, dst)
+        n += 1
+        if progress and (k + 1) % 50 == 0:
+            print(f"packed {k + 1}/{len(ds.videos)} videos", flush=True)
+    return n
+
+
+def pack_main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m pointst3r_net pack",
+                                 description="uncompressed, memory-mappable copy of a synth dataset for training")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    n = pack_dataset(a.data, a.out)
+    print(f"packed {n} videos into {a.out}")

@@ -130,12 +130,18 @@ def balanced_bce(logits, target, valid):
 
 
 def total_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
-    regr, parts = conf_regression_loss(pred, batch, cfg.conf_alpha)
+    """Steps that skip the DPT heads (no `pts3d1` in pred: matching-only steps) have no
+    regression term; their log reports it as NaN so curves do not mix the two kinds of step."""
+    if "pts3d1" in pred:
+        regr, parts = conf_regression_loss(pred, batch, cfg.conf_alpha)
+        regr_log = float(regr)
+    else:
+        regr, parts, regr_log = pred["desc1"].new_zeros(()), {}, float("nan")
     ls, ld, ns, nd = matching_loss(pred, batch, cfg, rng)
     vis = pred["desc1"].new_zeros(())
     if "vis1" in pred:
         vis = balanced_bce(pred["vis1"], batch["vis1"], batch["valid1"]) + balanced_bce(pred["vis2"], batch["vis2"], batch["valid2"])
     total = regr + cfg.w_static * ls + cfg.w_dynamic * ld + cfg.w_vis * vis
-    logs = {"total": float(total), "conf_regr": float(regr), "match_static": float(ls), "match_dynamic": float(ld),
+    logs = {"total": float(total), "conf_regr": regr_log, "match_static": float(ls), "match_dynamic": float(ld),
             "vis": float(vis), "n_static": ns, "n_dynamic": nd, **parts}
     return total, logs

@@ -308,10 +308,11 @@ class Head(nn.Module):
         if cfg.has_vis:
             self.head_vis = Mlp(idim, cfg.local_hidden, p2)
 
-    def local(self, enc, dec_last):
-        """-> desc [B,H,W,24] (unit), desc_conf [B,H,W], vis logits [B,H,W] or None."""
+    def local(self, enc, dec_last, grid=None):
+        """-> desc [B,H,W,24] (unit), desc_conf [B,H,W], vis logits [B,H,W] or None.
+        grid: token grid (rows, cols) when it is not the configured one (training crops)."""
         cfg = self.cfg
-        gh, gw = cfg.grid
+        gh, gw = grid or cfg.grid
         cat = torch.cat([enc, dec_last], dim=-1)
         lf = pixel_shuffle(self.head_local_features(cat), cfg.patch, gh, gw)  # B, 25, H, W
         lf = lf.permute(0, 2, 3, 1)
@@ -366,9 +367,9 @@ class Head(nn.Module):
             vis = pixel_shuffle(self.head_vis(cat), cfg.patch, gh, gw)[:, 0]
         return desc, desc_conf, vis
 
-    def pointmap(self, hooks, onnx_friendly: bool = False):
+    def pointmap(self, hooks, onnx_friendly: bool = False, grid=None):
         """hooks: 4 token maps -> pts3d [B,H,W,3], conf [B,H,W]."""
-        gh, gw = self.cfg.grid
+        gh, gw = grid or self.cfg.grid
         out = self.dpt(hooks, gh, gw).permute(0, 2, 3, 1)
         xyz = out[..., 0:3]
         d = torch.linalg.vector_norm(xyz, dim=-1, keepdim=True)
@@ -454,20 +455,48 @@ class PointSt3RNet(nn.Module):
                 h.dpt.head[4].weight.mul_(0.1)
                 h.dpt.head[4].bias.zero_()
 
+    def rope(self, part: str, grid=None):
+        """RoPE (cos, sin) of the encoder ('enc') or decoder ('dec') for a token grid.
+
+        The configured grid uses the precomputed buffers (what the exported graphs hold as
+        constants); any other grid (training on crops: RoPE only sees relative positions, so
+        the grid size is free) gets tables computed once and cached."""
+        if grid is None or tuple(grid) == tuple(self.cfg.grid):
+            return getattr(self, f"rope_cos_{part}"), getattr(self, f"rope_sin_{part}")
+        cache = self.__dict__.setdefault("_rope_cache", {})
+        dev = self.rope_cos_enc.device
+        key = (part, int(grid[0]), int(grid[1]), str(dev))
+        if key not in cache:
+            dim, heads = (self.cfg.enc_dim, self.cfg.enc_heads) if part == "enc" else (self.cfg.dec_dim, self.cfg.dec_heads)
+            c, s = rope_tables(int(grid[0]), int(grid[1]), dim // heads, self.cfg.rope_freq)
+            cache[key] = (c.to(dev), s.to(dev))
+        return cache[key]
+
+    def grid_of(self, img: torch.Tensor):
+        """Token grid of a [B,3,H,W] image (H, W multiples of the patch)."""
+        p = self.cfg.patch
+        H, W = int(img.shape[-2]), int(img.shape[-1])
+        if H % p or W % p:
+            raise ValueError(f"image {W}x{H} is not a multiple of the patch {p}")
+        return H // p, W // p
+
     # --- encoder
     def encode(self, img: torch.Tensor) -> torch.Tensor:
         """normalised image [B,3,H,W] -> tokens after enc_norm [B,N,enc_dim]."""
         x = self.patch_embed(img)
+        # exported graphs have the configured size: no shape arithmetic in the trace
+        grid = None if torch.jit.is_tracing() else self.grid_of(img)
+        c, s = self.rope("enc", grid)
         for blk in self.enc_blocks:
-            x = blk(x, self.rope_cos_enc, self.rope_sin_enc)
+            x = blk(x, c, s)
         return self.enc_norm(x)
 
     # --- decoder
-    def decode(self, f1: torch.Tensor, f2: torch.Tensor):
+    def decode(self, f1: torch.Tensor, f2: torch.Tensor, grid=None):
         """-> two lists of dec_depth+1 token maps [enc_out, dec_1, ..., dec_L (dec_norm'd)]."""
         out1, out2 = [f1], [f2]
         x1, x2 = self.decoder_embed(f1), self.decoder_embed(f2)
-        c, s = self.rope_cos_dec, self.rope_sin_dec
+        c, s = self.rope("dec", grid)
         for blk1, blk2 in zip(self.dec_blocks, self.dec_blocks2):
             n1 = blk1(x1, x2, c, s)
             n2 = blk2(x2, x1, c, s)
@@ -482,20 +511,30 @@ class PointSt3RNet(nn.Module):
         return [dec_list[i] for i in self.cfg.hooks]
 
     def forward(self, img1: torch.Tensor, img2: torch.Tensor, pointmap: bool = True):
-        f1, f2 = self.encode(img1), self.encode(img2)
-        return self.forward_tokens(f1, f2, pointmap=pointmap)
+        """Both views must have the same size; any multiple of the patch (training crops) works."""
+        if img1.shape != img2.shape:
+            raise ValueError(f"views differ in shape: {tuple(img1.shape)} vs {tuple(img2.shape)}")
+        grid = self.grid_of(img1)
+        grid = None if grid == tuple(self.cfg.grid) else grid
+        if self.training and img1.shape[0] == img2.shape[0]:
+            # siamese encoder: one batched pass over both views (same weights, same result)
+            f = self.encode(torch.cat([img1, img2], 0))
+            f1, f2 = f[: img1.shape[0]], f[img1.shape[0]:]
+        else:
+            f1, f2 = self.encode(img1), self.encode(img2)
+        return self.forward_tokens(f1, f2, pointmap=pointmap, grid=grid)
 
-    def forward_tokens(self, f1, f2, pointmap: bool = True, onnx_friendly: bool = False):
-        d1, d2 = self.decode(f1, f2)
+    def forward_tokens(self, f1, f2, pointmap: bool = True, onnx_friendly: bool = False, grid=None):
+        d1, d2 = self.decode(f1, f2, grid=grid)
         res = {}
         for v, (head, dl) in enumerate(((self.downstream_head1, d1), (self.downstream_head2, d2)), start=1):
-            desc, desc_conf, vis = head.local(dl[0], dl[-1])
+            desc, desc_conf, vis = head.local(dl[0], dl[-1], grid=grid)
             res[f"desc{v}"] = desc
             res[f"desc_conf{v}"] = desc_conf
             if vis is not None:
                 res[f"vis{v}"] = vis
             if pointmap:
-                pts, conf = head.pointmap(self.hooks(dl), onnx_friendly=onnx_friendly)
+                pts, conf = head.pointmap(self.hooks(dl), onnx_friendly=onnx_friendly, grid=grid)
                 res[f"pts3d{v}"] = pts  # view 2: pts3d_in_other_view (view 1's camera frame)
                 res[f"conf{v}"] = conf
         return res

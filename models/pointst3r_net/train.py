@@ -31,14 +31,16 @@ from .model import PointSt3RNet, build_model, normalise_image
 DEFAULT_STRIDES = "10,30,50,70,90,110,130,150,170"
 
 
-def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None):
+def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop=None, stride_weights="linear"):
     items = []
     for b in range(batch_size):
         if fixed is not None:
             vid, i, j = fixed[b % len(fixed)]
-            items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, vid=vid, ij=(i, j)))
+            items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, vid=vid, ij=(i, j),
+                                   crop=crop, stride_weights=stride_weights))
         else:
-            items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment))
+            items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, crop=crop,
+                                   stride_weights=stride_weights))
     img1 = torch.from_numpy(np.stack([it["img1"] for it in items])).permute(0, 3, 1, 2)
     img2 = torch.from_numpy(np.stack([it["img2"] for it in items])).permute(0, 3, 1, 2)
     batch = {"img1": normalise_image(img1), "img2": normalise_image(img2)}
@@ -50,6 +52,56 @@ def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None):
         batch[k] = [it[k] for it in items]
     batch["meta"] = [it["meta"] for it in items]
     return batch
+
+
+def parse_crop(text, cfg):
+    """'WxH' (model pixels, multiples of the patch, at most the input size) -> (W, H); '' -> None."""
+    if not text:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"error: --crop {text!r}: expected WxH, e.g. 128x96")
+    if w <= 0 or h <= 0 or w % cfg.patch or h % cfg.patch or w > cfg.width or h > cfg.height:
+        raise SystemExit(f"error: --crop {text!r}: width and height must be positive multiples of the patch "
+                         f"({cfg.patch}) and at most the input size {cfg.width}x{cfg.height}")
+    return (w, h)
+
+
+def step_plan(step, args, crop):
+    """What step `step` trains on: (crop or None for full size, run the pointmap heads?)."""
+    c = crop if (crop is not None and step < args.crop_steps) else None
+    pm = args.pointmap_every > 0 and step % args.pointmap_every == 0
+    return c, pm
+
+
+def dyn_ratio_at(step, args):
+    """The dynamic share r of the positives at `step`: --dyn-ratio-start for the first
+    --dyn-ratio-steps steps (a curriculum), --dyn-ratio after."""
+    if args.dyn_ratio_start is not None and step < args.dyn_ratio_steps:
+        return args.dyn_ratio_start
+    return args.dyn_ratio
+
+
+class Prefetcher:
+    """Builds step s+1's batch in a background thread while step s computes (numpy, PIL and
+    the correspondence maths release the GIL for most of their time). Every batch still
+    derives from its own (seed, step) generator, so results do not depend on the timing."""
+
+    def __init__(self, build, start, stop):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.build, self.stop = build, stop
+        self.pool = ThreadPoolExecutor(max_workers=1)
+        self.next = self.pool.submit(build, start) if start < stop else None
+
+    def get(self, step):
+        out = self.next.result()
+        self.next = self.pool.submit(self.build, step + 1) if step + 1 < self.stop else None
+        return out
+
+    def close(self):
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def lr_at(step, total, lr, lr_min, warmup):
@@ -97,7 +149,7 @@ def train(args) -> dict:
         raise SystemExit(f"error: --device {args.device}: CUDA is not available in this torch build / machine")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    ds = SynthDataset(args.data)
+    ds = SynthDataset(args.data, packed=args.packed)
     cfg = get_config(args.config, has_vis=not args.no_vis)
     torch.manual_seed(args.seed)
     net = build_model(cfg)
@@ -132,18 +184,36 @@ def train(args) -> dict:
         rng0 = np.random.default_rng([args.seed, 0])
         b0 = make_batch(ds, rng0, cfg, args.batch, strides, augment=False)
         fixed = b0["meta"]
+    crop = parse_crop(args.crop, cfg)
+
+    def build(step):
+        rng = np.random.default_rng([args.seed, step])
+        c, _ = step_plan(step, args, crop)
+        b = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed,
+                       crop=c, stride_weights=args.stride_weights)
+        return rng, b
+
     net.train()
-    t0 = time.time()
+    # training time is cumulative over --resume (the log's `time` is the run's CPU wall time)
+    t0 = time.time() - (float(history[-1].get("time", 0.0)) if history else 0.0)
     # a fresh run (not --resume) starts a fresh log
     log_f = open(out / "losses.jsonl", "a" if args.resume else "w")
+    pre = Prefetcher(build, start, args.steps) if args.prefetch else None
+    autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if args.bf16 else None)
     for step in range(start, args.steps):
-        rng = np.random.default_rng([args.seed, step])
+        rng, batch = pre.get(step) if pre else build(step)
         torch.manual_seed(args.seed * 1_000_003 + step)
-        batch = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed)
+        _, run_pm = step_plan(step, args, crop)
+        lcfg.dyn_ratio = dyn_ratio_at(step, args)
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args.steps, args.lr, args.lr_min, args.warmup)
-        pred = net(batch["img1"], batch["img2"])
+        if autocast is not None:
+            with autocast:
+                pred = net(batch["img1"], batch["img2"], pointmap=run_pm)
+            pred = {k: v.float() for k, v in pred.items()}
+        else:
+            pred = net(batch["img1"], batch["img2"], pointmap=run_pm)
         loss, logs = total_loss(pred, batch, lcfg, rng)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite loss at step {step}: {logs}")
@@ -151,17 +221,30 @@ def train(args) -> dict:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, args.clip)
         opt.step()
-        logs.update(step=step, lr=opt.param_groups[0]["lr"], time=round(time.time() - t0, 2))
+        logs.update(step=step, lr=opt.param_groups[0]["lr"], time=round(time.time() - t0, 2),
+                    pairs=(step + 1) * args.batch, size=list(batch["img1"].shape[-2:][::-1]),
+                    pointmap=bool(run_pm), dyn_ratio=lcfg.dyn_ratio)
         history.append(logs)
         log_f.write(json.dumps(logs) + "\n")
         log_f.flush()
         if step % args.log_every == 0 or step == args.steps - 1:
             print(f"step {step} loss {logs['total']:.4f} regr {logs['conf_regr']:.4f} "
-                  f"mS {logs['match_static']:.3f} mD {logs['match_dynamic']:.3f} vis {logs['vis']:.3f}", flush=True)
+                  f"mS {logs['match_static']:.3f} mD {logs['match_dynamic']:.3f} vis {logs['vis']:.3f} "
+                  f"t {logs['time']:.0f}s", flush=True)
         if (step + 1) % args.save_every == 0 or step == args.steps - 1:
             save_ckpt(last, net, opt, step + 1, history, vars(args))
             plot_losses(history, out / "loss.png")
+        if args.snapshot_every and (step + 1) % args.snapshot_every == 0:
+            # weights only (no optimiser): the learning-curve points (models/tools/learning_curve.py)
+            snap = out / f"snap_{step + 1:06d}.pth"
+            tmp = Path(str(snap) + ".tmp")
+            torch.save({"model": net.state_dict(), "args": {"model": model_args_string(net.cfg)},
+                        "config": net.cfg.to_dict(), "step": step + 1, "pairs": (step + 1) * args.batch,
+                        "time": round(time.time() - t0, 1)}, tmp)
+            os.replace(tmp, snap)
     log_f.close()
+    if pre:
+        pre.close()
     if start >= args.steps:
         plot_losses(history, out / "loss.png")
     return {"history": history, "out": str(out)}
@@ -172,6 +255,7 @@ def build_parser():
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="pointst3r-synth dataset root (dataset.json)")
     ap.add_argument("--out", required=True, help="run directory (checkpoints, loss curve)")
+    ap.add_argument("--packed", help="packed copy of --data (python -m pointst3r_net pack): mmap reads, no PNG decoding")
     ap.add_argument("--config", default="small", choices=["small", "full", "tiny"])
     ap.add_argument("--init", help="initial weights (MASt3R/PointSt3R .pth); freezes the encoder by default")
     ap.add_argument("--freeze-encoder", dest="freeze_encoder", action="store_true", default=None)
@@ -194,6 +278,19 @@ def build_parser():
                     help="plain InfoNCE (no descriptor-confidence weighting of the matching loss)")
     ap.add_argument("--match-conf-alpha", type=float, default=10.0)
     ap.add_argument("--strides", default=DEFAULT_STRIDES)
+    ap.add_argument("--stride-weights", default="linear", choices=["linear", "uniform"],
+                    help="stride probability: growing linearly with the stride (default) or uniform")
+    ap.add_argument("--crop", default="", help="train the first --crop-steps steps on WxH windows at the model's "
+                    "scale (e.g. 128x96), the same region of both frames; full-size views after")
+    ap.add_argument("--crop-steps", type=int, default=0)
+    ap.add_argument("--pointmap-every", type=int, default=1,
+                    help="run the DPT pointmap heads and their regression loss every N-th step (0: never); "
+                         "the other steps train matching and visibility only")
+    ap.add_argument("--dyn-ratio-start", type=float, default=None,
+                    help="dynamic share r for the first --dyn-ratio-steps steps (curriculum), --dyn-ratio after")
+    ap.add_argument("--dyn-ratio-steps", type=int, default=0)
+    ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the forward pass (AMX / AVX512-BF16 CPUs)")
+    ap.add_argument("--prefetch", action="store_true", help="build the next batch in a background thread")
     ap.add_argument("--no-aug", action="store_true")
     ap.add_argument("--overfit", action="store_true", help="repeat the first batch (no augmentation): debugging")
     ap.add_argument("--seed", type=int, default=0)
@@ -202,6 +299,8 @@ def build_parser():
                     help="torch device: cpu (default), cuda, cuda:N, or auto (cuda when available). "
                          "Data loading and the correspondence sampling stay on the CPU")
     ap.add_argument("--save-every", type=int, default=500)
+    ap.add_argument("--snapshot-every", type=int, default=0,
+                    help="also keep the weights every N steps as RUN_DIR/snap_<step>.pth (learning curve)")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--force", action="store_true")

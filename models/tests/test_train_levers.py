@@ -1,0 +1,161 @@
+"""The CPU training levers: same-scale crops (free token grid), matching-only steps, the
+dynamic-share curriculum, the packed (memory-mapped) dataset."""
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pointst3r_net.config import get_config
+from pointst3r_net.data import DataError, SynthDataset, crop_window, load_pair, pack_dataset, sample_pair
+from pointst3r_net.model import build_model
+from pointst3r_net.train import build_parser, dyn_ratio_at, make_batch, parse_crop, step_plan, train
+from synth_fixture import write_dataset
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("synth"), n_videos=2, T=12, W=64, H=48)
+
+
+def _args(data, out, *extra):
+    return build_parser().parse_args(["--data", str(data), "--out", str(out), "--config", "tiny", "--batch", "2",
+                                      "--npos", "128", "--threads", "1", "--warmup", "3", "--lr", "1e-3",
+                                      "--log-every", "1000", *extra])
+
+
+def test_configured_grid_is_the_exported_computation():
+    """At the configured size the network uses the registered RoPE buffers (the exported
+    graphs' constants), and the batched siamese encoding equals two separate passes."""
+    torch.manual_seed(0)
+    net = build_model(get_config("tiny"), init="random")
+    c, s = net.rope("enc", net.cfg.grid)
+    assert c is net.rope_cos_enc and s is net.rope_sin_enc
+    i1, i2 = torch.randn(2, 3, 48, 64), torch.randn(2, 3, 48, 64)
+    net.train()
+    with torch.no_grad():
+        a = net(i1, i2, pointmap=True)
+        f1, f2 = net.encode(i1), net.encode(i2)
+        b = net.forward_tokens(f1, f2, pointmap=True)
+    for k in b:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-5)
+
+
+def test_free_token_grid():
+    """Any multiple of the patch runs (RoPE tables for that grid, heads reshaped to it); a
+    crop's RoPE table is the configured grid's table restricted to the crop's rows/cols."""
+    torch.manual_seed(0)
+    net = build_model(get_config("tiny"), init="random").eval()
+    with torch.no_grad():
+        r = net(torch.randn(1, 3, 32, 48), torch.randn(1, 3, 32, 48), pointmap=True)
+    assert r["desc1"].shape == (1, 32, 48, 24) and r["vis2"].shape == (1, 32, 48)
+    assert r["pts3d2"].shape == (1, 32, 48, 3) and torch.isfinite(r["pts3d1"]).all()
+    torch.testing.assert_close(r["desc1"].norm(dim=-1), torch.ones(1, 32, 48))
+    c_full, _ = net.rope("dec", (3, 4))
+    c_crop, _ = net.rope("dec", (2, 3))
+    idx = torch.tensor([0, 1, 2, 4, 5, 6])  # rows 0-1, cols 0-2 of the 3x4 grid
+    torch.testing.assert_close(c_crop, c_full[idx])
+    with pytest.raises(ValueError, match="multiple of the patch"):
+        net(torch.randn(1, 3, 40, 48), torch.randn(1, 3, 40, 48))
+    with pytest.raises(ValueError, match="views differ"):
+        net(torch.randn(1, 3, 32, 48), torch.randn(1, 3, 48, 64))
+
+
+def test_crop_pairs_share_the_window(data):
+    """A crop is a window at the model's scale over the same region of both frames; its
+    supervision indexes the crop's pixels and agrees with the full-frame supervision."""
+    ds = SynthDataset(data)
+    rng = np.random.default_rng(3)
+    box = crop_window(rng, (0.0, 0.0, 64.0, 48.0), 64, 48, 32, 32)
+    assert math.isclose(box[2] - box[0], 32) and math.isclose(box[3] - box[1], 32)
+    assert 0 <= box[0] and box[2] <= 64 and 0 <= box[1] and box[3] <= 48
+    # a 64x48 crop of a 64x48 frame without augmentation is the full-frame view, bit for bit
+    full = load_pair(ds, np.random.default_rng(5), 64, 48, [3], augment=False, vid=ds.videos[0], ij=(2, 5))
+    same = load_pair(ds, np.random.default_rng(5), 64, 48, [3], augment=False, vid=ds.videos[0], ij=(2, 5),
+                     crop=(64, 48))
+    for k in ("img1", "img2", "pts1", "pts2", "vis1", "m1", "m2", "mdyn"):
+        np.testing.assert_array_equal(full[k], same[k])
+    for seed in range(4):
+        tg = load_pair(ds, np.random.default_rng(seed), 64, 48, [1, 3, 6], augment=True, crop=(32, 32))
+        assert tg["img1"].shape == (32, 32, 3) and tg["img2"].shape == (32, 32, 3)
+        assert tg["pts1"].shape == (32, 32, 3) and tg["vis1"].shape == (32, 32)
+        if len(tg["m1"]):
+            assert tg["m1"].max() < 32 * 32 and tg["m2"].max() < 32 * 32
+
+
+def test_stride_weights():
+    rng = np.random.default_rng(0)
+    uni = np.array([abs(np.subtract(*sample_pair(rng, 48, [1, 20, 40], "uniform"))) for _ in range(3000)])
+    lin = np.array([abs(np.subtract(*sample_pair(rng, 48, [1, 20, 40], "linear"))) for _ in range(3000)])
+    assert set(uni) == {1, 20, 40} and 0.29 < (uni == 1).mean() < 0.38  # 1/3
+    assert (lin == 1).mean() < 0.04  # 1/61
+    with pytest.raises(ValueError, match="stride weights"):
+        sample_pair(rng, 48, [1, 2, 3], "square")
+
+
+def test_step_plan_and_curriculum(data):
+    a = _args(data, "/nonexistent", "--crop", "32x32", "--crop-steps", "5", "--pointmap-every", "3",
+              "--dyn-ratio", "0.95", "--dyn-ratio-start", "0.5", "--dyn-ratio-steps", "4")
+    crop = parse_crop(a.crop, get_config("tiny"))
+    assert crop == (32, 32)
+    plans = [step_plan(s, a, crop) for s in range(7)]
+    assert [p[0] for p in plans] == [(32, 32)] * 5 + [None] * 2
+    assert [p[1] for p in plans] == [True, False, False, True, False, False, True]
+    assert [dyn_ratio_at(s, a) for s in range(6)] == [0.5] * 4 + [0.95] * 2
+    for bad in ("40x32", "32", "128x96", "0x16"):
+        with pytest.raises(SystemExit, match="--crop"):
+            parse_crop(bad, get_config("tiny"))
+
+
+def test_training_with_levers_logs_and_resumes(data, tmp_path):
+    """Crops then full size, the DPT heads every 2nd step (the others log no regression), the
+    curriculum; --resume continues exactly."""
+    extra = ["--crop", "32x32", "--crop-steps", "3", "--pointmap-every", "2", "--dyn-ratio-start", "0.5",
+             "--dyn-ratio-steps", "2", "--save-every", "3", "--snapshot-every", "3"]
+    full = train(_args(data, tmp_path / "a", "--steps", "6", *extra))
+    h = full["history"]
+    assert [x["size"] for x in h] == [[32, 32]] * 3 + [[64, 48]] * 3
+    assert [x["pointmap"] for x in h] == [True, False] * 3
+    assert all(math.isnan(x["conf_regr"]) != x["pointmap"] for x in h)
+    assert [x["dyn_ratio"] for x in h] == [0.5, 0.5, 0.95, 0.95, 0.95, 0.95]
+    assert all(np.isfinite(x["total"]) for x in h)
+    snaps = sorted(p.name for p in (tmp_path / "a").glob("snap_*.pth"))
+    assert snaps == ["snap_000003.pth", "snap_000006.pth"]
+    ck = torch.load(tmp_path / "a" / "snap_000003.pth", weights_only=True)
+    assert ck["pairs"] == 6 and "optimizer" not in ck
+    lines = [json.loads(x) for x in (tmp_path / "a" / "losses.jsonl").read_text().splitlines()]
+    assert len(lines) == 6 and math.isnan(lines[1]["conf_regr"])
+    train(_args(data, tmp_path / "b", "--steps", "3", *extra))
+    part = train(_args(data, tmp_path / "b", "--steps", "6", "--resume", *extra))
+    np.testing.assert_allclose([x["total"] for x in h], [x["total"] for x in part["history"]], rtol=1e-5)
+    assert part["history"][-1]["time"] >= part["history"][2]["time"]
+
+
+def test_packed_dataset_is_identical(data, tmp_path):
+    """The packed copy gives the same frames, annotations and training batches, bit for bit;
+    a pack of another dataset or a missing pack is refused with the file named."""
+    pk = tmp_path / "packed"
+    assert pack_dataset(data, pk, progress=False) == 2
+    assert pack_dataset(data, pk, progress=False) == 0  # already packed: kept
+    a, b = SynthDataset(data), SynthDataset(data, packed=pk)
+    v = a.videos[1]
+    np.testing.assert_array_equal(a.frame(v, 7), b.frame(v, 7))
+    for k in ("depth", "object_id", "intrinsics", "extrinsics_w2c", "object_poses"):
+        np.testing.assert_array_equal(np.asarray(a.annotations(v)[k], np.float64),
+                                      np.asarray(b.annotations(v)[k], np.float64))
+    cfg = get_config("tiny")
+    for crop in (None, (32, 32)):
+        ba = make_batch(a, np.random.default_rng([0, 4]), cfg, 2, [1, 3, 6], True, crop=crop)
+        bb = make_batch(b, np.random.default_rng([0, 4]), cfg, 2, [1, 3, 6], True, crop=crop)
+        for k in ("img1", "img2", "pts1", "pts2", "vis1", "vis2", "valid1"):
+            torch.testing.assert_close(ba[k], bb[k], rtol=0, atol=0)
+        for x, y in zip(ba["m2"], bb["m2"]):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(DataError, match="pack.json"):
+        SynthDataset(data, packed=tmp_path)
+    other = write_dataset(tmp_path / "other", n_videos=1, T=6, W=64, H=48)
+    with pytest.raises(DataError, match="another dataset"):
+        SynthDataset(other, packed=pk)
+    with pytest.raises(DataError, match="another dataset"):
+        pack_dataset(other, pk, progress=False)
