@@ -1,4 +1,4 @@
-"""python -m pointst3r_net {export,train,evaluate,track,golden,flops,pack,import-bundle} ..."""
+"""python -m pointst3r_net {export,train,evaluate,track,golden,flops,pack,import-bundle,calibrate-vis} ..."""
 import sys
 
 
@@ -12,6 +12,7 @@ def main():
         "track": "pointst3r_net.track_dataset",
         "pack": "pointst3r_net.data:pack_main",
         "import-bundle": "pointst3r_net.onnx_import",
+        "calibrate-vis": "pointst3r_net.calibrate",
     }
     if len(sys.argv) < 2 or sys.argv[1] not in cmds:
         print("usage: python -m pointst3r_net {" + ",".join(cmds) + "} [args]  (-h after a command for help)")

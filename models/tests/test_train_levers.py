@@ -159,3 +159,28 @@ def test_packed_dataset_is_identical(data, tmp_path):
         SynthDataset(other, packed=pk)
     with pytest.raises(DataError, match="another dataset"):
         pack_dataset(other, pk, progress=False)
+
+
+def test_visibility_prior_correction(data, tmp_path):
+    """calibrate-vis measures the visible share on training pairs and shifts both views'
+    visibility logits by its logit; the rest of the checkpoint is unchanged."""
+    from pointst3r_net.calibrate import main as calibrate, visible_share
+
+    train(_args(data, tmp_path / "r", "--steps", "1"))
+    out = tmp_path / "cal.pth"
+    calibrate(["--checkpoint", str(tmp_path / "r" / "last.pth"), "--data", str(data), "--out", str(out),
+               "--pairs", "6"])
+    a = torch.load(tmp_path / "r" / "last.pth", weights_only=False)
+    b = torch.load(out, weights_only=False)
+    pi = visible_share(SynthDataset(data), 64, 48, 6, 99, list(range(1, 12)))
+    assert 0 < pi < 1 and math.isclose(b["vis_prior"]["visible_share"], pi)
+    shift = math.log(pi / (1 - pi))
+    for k, v in a["model"].items():
+        if k.endswith("head_vis.fc2.bias"):
+            torch.testing.assert_close(b["model"][k], v + shift)
+        else:
+            assert torch.equal(b["model"][k], v), k
+    with pytest.raises(SystemExit, match="exists"):
+        calibrate(["--checkpoint", str(out), "--data", str(data), "--out", str(out)])
+    with pytest.raises(SystemExit, match="already prior-corrected"):
+        calibrate(["--checkpoint", str(out), "--data", str(data), "--out", str(tmp_path / "twice.pth")])
