@@ -157,9 +157,14 @@ def train(args) -> dict:
         rep = load_checkpoint(net, args.init)
         print(rep.summary())
     freeze = args.freeze_encoder if args.freeze_encoder is not None else bool(args.init)
+    only = tuple(x for x in args.train_only.split(",") if x)
     for n, p in net.named_parameters():
         if freeze and n.startswith(("patch_embed", "enc_blocks", "enc_norm")):
             p.requires_grad_(False)
+        if only and not n.startswith(only):
+            p.requires_grad_(False)
+    if only and not any(p.requires_grad for p in net.parameters()):
+        raise SystemExit(f"error: --train-only {args.train_only!r} matches no parameter")
     net.to(device)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
@@ -261,6 +266,10 @@ def build_parser():
     ap.add_argument("--freeze-encoder", dest="freeze_encoder", action="store_true", default=None)
     ap.add_argument("--train-encoder", dest="freeze_encoder", action="store_false")
     ap.add_argument("--no-vis", action="store_true")
+    ap.add_argument("--train-only", default="",
+                    help="train only parameters whose names start with one of these comma-separated prefixes, "
+                         "e.g. downstream_head1.dpt,downstream_head2.dpt (a pointmap-only phase that leaves the "
+                         "2D outputs unchanged)")
     ap.add_argument("--steps", type=int, default=10000)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=5e-5)

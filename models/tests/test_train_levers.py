@@ -10,19 +10,12 @@ import torch
 from pointst3r_net.config import get_config
 from pointst3r_net.data import DataError, SynthDataset, crop_window, load_pair, pack_dataset, sample_pair
 from pointst3r_net.model import build_model
-from pointst3r_net.train import build_parser, dyn_ratio_at, make_batch, parse_crop, step_plan, train
+from pointst3r_net.train import dyn_ratio_at, make_batch, parse_crop, step_plan, train
 from synth_fixture import write_dataset
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return write_dataset(tmp_path_factory.mktemp("synth"), n_videos=2, T=12, W=64, H=48)
-
-
-def _args(data, out, *extra):
-    return build_parser().parse_args(["--data", str(data), "--out", str(out), "--config", "tiny", "--batch", "2",
-                                      "--npos", "128", "--threads", "1", "--warmup", "3", "--lr", "1e-3",
-                                      "--log-every", "1000", *extra])
+# the synthetic dataset fixture and the tiny-config argument builder of test_train.py
+from test_train import _args, data  # noqa: E402,F401
 
 
 def test_configured_grid_is_the_exported_computation():
@@ -184,3 +177,17 @@ def test_visibility_prior_correction(data, tmp_path):
         calibrate(["--checkpoint", str(out), "--data", str(data), "--out", str(out)])
     with pytest.raises(SystemExit, match="already prior-corrected"):
         calibrate(["--checkpoint", str(out), "--data", str(data), "--out", str(tmp_path / "twice.pth")])
+
+
+def test_train_only_leaves_the_rest_unchanged(data, tmp_path):
+    """--train-only the DPT heads: every other weight stays bit-identical (the 2D outputs of a
+    pointmap-only phase are those of the model it started from)."""
+    train(_args(data, tmp_path / "base", "--steps", "1"))
+    train(_args(data, tmp_path / "dpt", "--steps", "2", "--init", str(tmp_path / "base" / "last.pth"),
+                "--train-only", "downstream_head1.dpt,downstream_head2.dpt", "--train-encoder"))
+    a = torch.load(tmp_path / "base" / "last.pth", weights_only=False)["model"]
+    b = torch.load(tmp_path / "dpt" / "last.pth", weights_only=False)["model"]
+    changed = [k for k in a if not torch.equal(a[k], b[k])]
+    assert changed and all(".dpt." in k for k in changed), changed
+    with pytest.raises(SystemExit, match="matches no parameter"):
+        train(_args(data, tmp_path / "none", "--steps", "1", "--train-only", "no_such_module"))
