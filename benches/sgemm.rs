@@ -8,6 +8,12 @@
 //! unfused, and fused (`pointst3r::runtime::attention`). Elements/s are multiply-adds of the
 //! two products.
 //!
+//! Group `int8`: a quantised layer's product three ways on the same shape, as plain calls:
+//! our f32 kernel on the dequantised weights (`f32`), our int8 kernels (`pointst3r::runtime::
+//! i8gemm`, each one this CPU has: `avx512bw`, `avx2`) on already-quantised activations
+//! (`i8-*`), and the whole `Int8Linear` op (activation quantisation + int8 product + rescale,
+//! `op-*`). Elements/s are multiply-adds.
+//!
 //! `cargo bench --bench sgemm -- --warm-up-time 1 --measurement-time 3`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
@@ -133,5 +139,56 @@ fn bench_attention(cr: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench, bench_attention);
+fn bench_int8(cr: &mut Criterion) {
+    use pointst3r::runtime::i8gemm::{gemm_i8, I8Isa, PackedI8};
+    use pointst3r::runtime::int8linear::Int8Linear;
+    use pointst3r::runtime::sgemm::{sgemm_packed, Isa, PackedB};
+    let mut g = cr.benchmark_group("int8");
+    g.sample_size(10);
+    let shapes = [
+        (192usize, 128usize, 128usize),
+        (192, 288, 384),
+        (192, 256, 768),
+        (192, 1024, 256),
+        (768, 1024, 4096),
+    ];
+    for &(m, k, n) in &shapes {
+        g.throughput(Throughput::Elements((m * k * n) as u64));
+        let id = format!("{m}x{k}x{n}");
+        let x = noise(m * k, 7);
+        let w8: Vec<i8> = noise(k * n, 8).iter().map(|v| (v * 254.0) as i8).collect();
+        let ws: Vec<f32> = vec![0.01; n];
+        let wf: Vec<f32> = w8.iter().map(|&v| f32::from(v) * 0.01).collect();
+        let mut y = vec![0f32; m * n];
+        if Isa::detect() == Isa::Avx512 {
+            let pb = PackedB::new(&wf, k, n);
+            let mut scratch = Vec::new();
+            g.bench_function(BenchmarkId::new("f32", &id), |b| {
+                b.iter(|| sgemm_packed(Isa::Avx512, &x, &pb, &mut y, m, &mut scratch))
+            });
+        }
+        let q: Vec<i8> = x.iter().map(|v| (v * 254.0) as i8).collect();
+        let scales = vec![0.004; m];
+        for isa in [I8Isa::Avx512bw, I8Isa::Avx2] {
+            if !isa.available() {
+                continue;
+            }
+            let pw = std::sync::Arc::new(PackedI8::new(isa, &w8, (k, n, n), &ws, None));
+            let mut scratch = Vec::new();
+            g.bench_function(BenchmarkId::new(format!("i8-{}", isa.name()), &id), |b| {
+                b.iter(|| gemm_i8(&q, m, &pw, &scales, &mut y, &mut scratch))
+            });
+            let op = Int8Linear {
+                per_token: true,
+                w: pw.clone(),
+            };
+            g.bench_function(BenchmarkId::new(format!("op-{}", isa.name()), &id), |b| {
+                b.iter(|| op.compute(&x, &mut y))
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_attention, bench_int8);
 criterion_main!(benches);

@@ -128,6 +128,7 @@ fn main() -> Result<()> {
         &bundle,
         LoadOptions {
             pointmap: a.three_d,
+            ..Default::default()
         },
     )?);
     let load_s = t0.elapsed().as_secs_f64();

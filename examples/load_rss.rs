@@ -62,7 +62,13 @@ fn main() -> anyhow::Result<()> {
     );
     report("start (bundle checked)", weights);
     let t1 = Instant::now();
-    let net = Network::load_with(&bundle, LoadOptions { pointmap: three_d })?;
+    let net = Network::load_with(
+        &bundle,
+        LoadOptions {
+            pointmap: three_d,
+            ..Default::default()
+        },
+    )?;
     let loaded = t1.elapsed();
     report("loaded + optimised", weights);
     let (w, h) = net.input_size();

@@ -134,7 +134,7 @@ fn load_plan(path: &Path, inputs: &[Vec<usize>]) -> Result<Plan> {
     for (i, shape) in inputs.iter().enumerate() {
         model = model.with_input_fact(i, f32::fact(shape.clone()).into())?;
     }
-    pointst3r::runtime::optimize::optimize(model)?.into_runnable()
+    pointst3r::runtime::optimize::optimize(model, Default::default())?.into_runnable()
 }
 
 fn noise(shape: &[usize], seed: u32) -> TValue {

@@ -985,15 +985,7 @@ fn warn_if_slow(bundle: &Bundle) {
 }
 
 fn cpu_name() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|v| v.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into())
+    pointst3r::runtime::cpu::cpu_name()
 }
 
 fn cmd_info(a: InfoArgs) -> Result<()> {
@@ -1003,11 +995,17 @@ fn cmd_info(a: InfoArgs) -> Result<()> {
     println!("CPU: {} ({cores} logical cores)", cpu_name());
     println!("features: {}", cpu.summary());
     println!(
-        "int8 matmul kernels: {}",
+        "int8 matmul kernels: tract's {}; ours ({}) {}",
         if cpu.int8_fast() {
             "fast here (VNNI / AMX / dot product)"
         } else {
-            "SLOW here (no VNNI / AMX / dot product): prefer fp32 or int8-weights bundles"
+            "slow here (no VNNI / AMX / dot product)"
+        },
+        pointst3r::runtime::i8gemm::I8Isa::detect().name(),
+        if cpu.int8_ours() {
+            "available"
+        } else {
+            "not available (no AVX2 / AVX-512BW)"
         }
     );
     let dir = match &a.model {
@@ -1033,6 +1031,7 @@ fn cmd_info(a: InfoArgs) -> Result<()> {
         &bundle,
         pointst3r::runtime::LoadOptions {
             pointmap: m.graphs.contains_key("pointmap"),
+            ..Default::default()
         },
     )
     .with_context(|| format!("loading {}", dir.display()))?;
@@ -1077,6 +1076,39 @@ fn cmd_info(a: InfoArgs) -> Result<()> {
                         l["node"].as_str().unwrap_or("?")
                     );
                 }
+            }
+        }
+    }
+    let choices = pointst3r::runtime::int8linear::int8_choices();
+    if !choices.is_empty() {
+        let mut counts = std::collections::BTreeMap::<String, usize>::new();
+        for c in &choices {
+            *counts.entry(c.kernel.name()).or_default() += 1;
+        }
+        let counts: Vec<String> = counts.iter().map(|(k, n)| format!("{k} x{n}")).collect();
+        println!(
+            "\nint8 layers, kernel chosen at load (fastest measured of ours, tract's int8, f32 on \
+             dequantised weights; POINTST3R_INT8_KERNEL forces one): {}",
+            counts.join(", ")
+        );
+        let mut shown = std::collections::HashSet::new();
+        for c in &choices {
+            // One line per distinct shape (layers of one shape share the measurement), or
+            // every layer with --layers.
+            if a.layers || shown.insert((c.m, c.k, c.n)) {
+                println!(
+                    "  {:>4} x {:>4} x {:>4}  {:<16} {}{}",
+                    c.m,
+                    c.k,
+                    c.n,
+                    c.kernel.name(),
+                    c.why,
+                    if a.layers {
+                        format!("  [{}]", c.layer)
+                    } else {
+                        String::new()
+                    }
+                );
             }
         }
     }

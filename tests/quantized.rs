@@ -100,6 +100,35 @@ fn variants_stay_close_to_fp32() {
             to.as_str()
         );
         assert!(m1 > min_mean && m2 > min_mean, "{}: {m1} {m2}", to.as_str());
+        if to == Precision::Int8 {
+            int8_paths_stay_close(&b, &base, c, min_mean);
+        }
+    }
+}
+
+/// The int8 bundle on the real pair with each SIMD kernel path forced (the default above
+/// measured and picked one per layer): every path holds the same bound.
+fn int8_paths_stay_close(b: &Bundle, base: &PairOutputs, c: usize, min_mean: f64) {
+    use pointst3r::runtime::i8gemm::I8Isa;
+    use pointst3r::runtime::int8linear::{Int8Kernel, Int8Policy};
+    use pointst3r::runtime::LoadOptions;
+    let mut kernels = vec![Int8Kernel::Tract, Int8Kernel::F32];
+    kernels.extend(
+        [I8Isa::Avx2, I8Isa::Avx512bw]
+            .into_iter()
+            .filter(|i| i.available())
+            .map(Int8Kernel::Ours),
+    );
+    for kernel in kernels {
+        let opts = LoadOptions {
+            int8_kernel: Int8Policy::Force(kernel),
+            ..Default::default()
+        };
+        let out = pair(&Network::load_with(b, opts).unwrap());
+        let (m1, n1) = cosines(base.desc1(), out.desc1(), c);
+        let (m2, n2) = cosines(base.desc2(), out.desc2(), c);
+        eprintln!("int8 {kernel:?}: desc cosine to fp32 mean {m1:.5}/{m2:.5}, min {n1:.4}/{n2:.4}");
+        assert!(m1 > min_mean && m2 > min_mean, "{kernel:?}: {m1} {m2}");
     }
 }
 
@@ -112,63 +141,93 @@ fn plain_plan(path: &Path, shapes: &[Vec<usize>]) -> std::sync::Arc<TypedSimpleP
     m.into_optimized().unwrap().into_runnable().unwrap()
 }
 
+/// Every int8 kernel path (forced), against tract running the standard-ONNX graph: no per-run
+/// work over weights is left, the path's ops are in the plan, and the encoder's tokens agree.
+/// Each path available on this CPU is exercised whatever the CPU (our AVX2 and scalar kernels
+/// on an AVX-512 machine too), as the dispatcher may pick any of them elsewhere.
 #[test]
-fn int8_plan_has_no_weight_work_and_matches_the_standard_graph() {
+fn every_int8_kernel_path_matches_the_standard_graph() {
+    use pointst3r::runtime::i8gemm::I8Isa;
+    use pointst3r::runtime::int8linear::{Int8Kernel, Int8Policy};
     let tmp = tempfile::tempdir().unwrap();
     let b = quantized(Precision::Int8, tmp.path());
     let path = b.dir().join("encoder.onnx");
     let shape = vec![1usize, 3, 192, 256];
-    let mut m = tract_onnx::onnx().model_for_path(&path).unwrap();
-    m = m
-        .with_input_fact(0, f32::fact(shape.clone()).into())
-        .unwrap();
-    let ours = optimize::optimize(m).unwrap();
-    // No node but constants computes from constants only: nothing runs over weights per call.
-    for n in &ours.nodes {
-        if n.op_is::<Const>() || n.inputs.is_empty() {
-            continue;
-        }
-        let all_const = n
-            .inputs
-            .iter()
-            .all(|i| ours.outlet_fact(*i).unwrap().konst.is_some());
-        assert!(!all_const, "per-run work over constants left: {n}");
-        let op = n.op.name();
-        assert!(
-            !(op.contains("Dequantize") || op.starts_with("Reduce<Sum")),
-            "weight-side op left in the plan: {n}"
-        );
-    }
-    let int8_mm = ours
-        .nodes
-        .iter()
-        .filter(|n| n.op.name() == "OptMatMul" && format!("{:?}", n.op).contains("I32"))
-        .count();
-    assert!(int8_mm >= 24, "only {int8_mm} int8 matmuls in the plan");
-    assert!(ours
-        .nodes
-        .iter()
-        .any(|n| n.op.name() == "pointst3r.DynQuant"));
-    assert!(ours
-        .nodes
-        .iter()
-        .any(|n| n.op.name() == "pointst3r.Rescale"));
-
-    // Our fused plan against tract running the standard ops on the same noise image.
-    let ours = ours.into_runnable().unwrap();
-    let plain = plain_plan(&path, std::slice::from_ref(&shape));
     let n: usize = shape.iter().product();
     let x: Vec<f32> = (0..n)
         .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
         .collect();
-    let x = tract_ndarray::ArrayD::from_shape_vec(shape, x).unwrap();
-    let a = ours.run(tvec!(Tensor::from(x.clone()).into())).unwrap();
-    let p = plain.run(tvec!(Tensor::from(x).into())).unwrap();
-    let a = a[0].to_plain_array_view::<f32>().unwrap();
+    let x = tract_ndarray::ArrayD::from_shape_vec(shape.clone(), x).unwrap();
+    let plain = plain_plan(&path, std::slice::from_ref(&shape));
+    let p = plain.run(tvec!(Tensor::from(x.clone()).into())).unwrap();
     let p = p[0].to_plain_array_view::<f32>().unwrap();
-    let (mean, min) = cosines(a.as_slice().unwrap(), p.as_slice().unwrap(), 256);
-    eprintln!("encoder tokens, fused vs standard ops: cosine mean {mean:.6}, min {min:.5}");
-    assert!(mean > 0.999 && min > 0.99, "mean {mean}, min {min}");
+    let mut kernels = vec![Int8Kernel::Tract, Int8Kernel::F32];
+    for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
+        if isa.available() {
+            kernels.push(Int8Kernel::Ours(isa));
+        } else {
+            eprintln!("{isa:?}: not on this CPU, not tested here");
+        }
+    }
+    for kernel in kernels {
+        let m = tract_onnx::onnx()
+            .model_for_path(&path)
+            .unwrap()
+            .with_input_fact(0, f32::fact(shape.clone()).into())
+            .unwrap();
+        let ours = optimize::optimize(m, Int8Policy::Force(kernel)).unwrap();
+        // No node but constants computes from constants only: nothing runs over weights per call.
+        for n in &ours.nodes {
+            if n.op_is::<Const>() || n.inputs.is_empty() {
+                continue;
+            }
+            let all_const = n
+                .inputs
+                .iter()
+                .all(|i| ours.outlet_fact(*i).unwrap().konst.is_some());
+            assert!(
+                !all_const,
+                "{kernel:?}: per-run work over constants left: {n}"
+            );
+            let op = n.op.name();
+            assert!(
+                !(op.contains("Dequantize") || op.starts_with("Reduce<Sum")),
+                "{kernel:?}: weight-side op left in the plan: {n}"
+            );
+        }
+        let count = |f: &dyn Fn(&TypedNode) -> bool| ours.nodes.iter().filter(|n| f(n)).count();
+        let tract_i8 =
+            count(&|n| n.op.name() == "OptMatMul" && format!("{:?}", n.op).contains("I32"));
+        let dynquant = count(&|n| n.op.name() == "pointst3r.DynQuant");
+        let linear = count(&|n| n.op.name() == "pointst3r.Int8Linear");
+        match kernel {
+            Int8Kernel::Tract => {
+                assert!(tract_i8 >= 24, "only {tract_i8} int8 matmuls in the plan");
+                assert!(dynquant >= 24 && linear == 0);
+                assert!(ours
+                    .nodes
+                    .iter()
+                    .any(|n| n.op.name() == "pointst3r.Rescale"));
+            }
+            Int8Kernel::F32 => assert_eq!((tract_i8, dynquant, linear), (0, 0, 0)),
+            Int8Kernel::Ours(_) => {
+                assert!(linear >= 24, "only {linear} Int8Linear ops");
+                assert_eq!((tract_i8, dynquant), (0, 0));
+            }
+        }
+        // The plan against tract running the standard ops on the same noise image.
+        let ours = ours.into_runnable().unwrap();
+        let a = ours.run(tvec!(Tensor::from(x.clone()).into())).unwrap();
+        let a = a[0].to_plain_array_view::<f32>().unwrap();
+        let (mean, min) = cosines(a.as_slice().unwrap(), p.as_slice().unwrap(), 256);
+        eprintln!(
+            "{kernel:?}: encoder tokens vs standard ops: cosine mean {mean:.6}, min {min:.5}"
+        );
+        assert!(
+            mean > 0.999 && min > 0.99,
+            "{kernel:?}: mean {mean}, min {min}"
+        );
+    }
 }
 
 /// Calibration on a real pair of the bundled clip: the first layers of each graph, each alone

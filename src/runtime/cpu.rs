@@ -3,6 +3,22 @@
 
 use std::fmt::Write;
 
+/// The tract version this crate is built against (pinned exactly in Cargo.toml).
+pub const TRACT_VERSION: &str = "0.23.10";
+
+/// The CPU's model name (`/proc/cpuinfo`), or `unknown CPU`.
+pub fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
 /// The CPU features that decide which matmul kernels tract can use.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct CpuFeatures {
@@ -10,6 +26,7 @@ pub struct CpuFeatures {
     pub avx2: bool,
     pub fma: bool,
     pub avx512f: bool,
+    pub avx512bw: bool,
     pub avx512vnni: bool,
     pub avxvnni: bool,
     pub amx_int8: bool,
@@ -32,6 +49,7 @@ impl CpuFeatures {
             f.avx2 = has!("avx2");
             f.fma = has!("fma");
             f.avx512f = has!("avx512f");
+            f.avx512bw = has!("avx512bw");
             f.avx512vnni = has!("avx512vnni");
             f.avxvnni = has!("avxvnni");
             // AMX-INT8: CPUID leaf 7, EDX bit 25 (`is_x86_feature_detected!("amx-int8")` is
@@ -60,6 +78,11 @@ impl CpuFeatures {
         self.avx512vnni || self.avxvnni || self.amx_int8 || self.dotprod
     }
 
+    /// Whether our own int8 kernel (`i8gemm`: AVX2 / AVX-512BW `vpmaddubsw`) runs here.
+    pub fn int8_ours(&self) -> bool {
+        self.avx2 || self.avx512bw
+    }
+
     /// The features as one line (`avx2 fma avx512f ...`).
     pub fn summary(&self) -> String {
         let mut s = String::from(self.arch);
@@ -67,6 +90,7 @@ impl CpuFeatures {
             (self.avx2, "avx2"),
             (self.fma, "fma"),
             (self.avx512f, "avx512f"),
+            (self.avx512bw, "avx512bw"),
             (self.avx512vnni, "avx512vnni"),
             (self.avxvnni, "avxvnni"),
             (self.amx_int8, "amx-int8"),
@@ -86,11 +110,10 @@ impl CpuFeatures {
     /// `None` where it runs as intended.
     pub fn warning_for(&self, precision: &str) -> Option<String> {
         match precision {
-            "int8" if !self.int8_fast() => Some(format!(
-                "WARNING: this is an int8 bundle but this CPU ({}) has no VNNI, AMX or dot-product \
-                 instructions: tract's int8 matmuls run far slower than f32 here. Use the fp32 \
-                 bundle, or an int8-weights bundle (`pointst3r quantize --to int8-weights`: int8 \
-                 on disk, f32 compute).",
+            "int8" if !self.int8_fast() && !self.int8_ours() => Some(format!(
+                "NOTE: this CPU ({}) has no int8 instructions tract or pointst3r use (VNNI, AMX, \
+                 dot product, AVX2, AVX-512BW): the int8 layers run in f32 on dequantised \
+                 weights (measured at load), about as fast as the fp32 bundle.",
                 self.summary()
             )),
             "fp16" if self.arch == "x86_64" => None, // f16 storage, f32 compute: no slow path.
@@ -104,20 +127,22 @@ mod tests {
     use super::*;
 
     #[test]
-    fn int8_warning_only_without_fast_int8() {
-        let slow = CpuFeatures {
+    fn int8_note_only_without_any_int8_kernel() {
+        let bare = CpuFeatures {
             arch: "x86_64",
-            avx2: true,
             fma: true,
             ..Default::default()
         };
-        let w = slow.warning_for("int8").expect("a warning");
-        assert!(w.contains("int8-weights") && w.contains("avx2"), "{w}");
-        assert_eq!(slow.warning_for("fp32"), None);
-        assert_eq!(slow.warning_for("int8-weights"), None);
+        let w = bare.warning_for("int8").expect("a note");
+        assert!(w.contains("f32") && w.contains("x86_64 fma"), "{w}");
+        assert_eq!(bare.warning_for("fp32"), None);
+        assert_eq!(bare.warning_for("int8-weights"), None);
+        let avx2 = CpuFeatures { avx2: true, ..bare };
+        assert!(!avx2.int8_fast() && avx2.int8_ours());
+        assert_eq!(avx2.warning_for("int8"), None);
         let vnni = CpuFeatures {
             avx512vnni: true,
-            ..slow
+            ..bare
         };
         assert_eq!(vnni.warning_for("int8"), None);
         let arm = CpuFeatures {

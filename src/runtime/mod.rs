@@ -3,6 +3,8 @@
 pub mod attention;
 pub mod bundle;
 pub mod cpu;
+pub mod i8gemm;
+pub mod int8linear;
 pub mod net;
 pub mod optimize;
 pub mod qops;

@@ -60,6 +60,8 @@ impl PointmapOutputs {
 pub struct LoadOptions {
     /// Also load the pointmap graph (3D output).
     pub pointmap: bool,
+    /// How each int8 layer's kernel is chosen (int8 bundles; see `int8linear`).
+    pub int8_kernel: super::int8linear::Int8Policy,
 }
 
 /// The decoder's outputs for one pair: those the runtime reads (see [`Network::load_with`]),
@@ -166,7 +168,12 @@ fn plan_kernels(plan: &Plan) -> std::collections::BTreeMap<String, usize> {
 
 /// Loads and optimises one graph; with `outputs`, only those outputs (by name, in that
 /// order) stay, and whatever only the others need is cut from the plan.
-fn load_plan(path: &Path, inputs: &[Vec<usize>], outputs: Option<&[&str]>) -> Result<Plan> {
+fn load_plan(
+    path: &Path,
+    inputs: &[Vec<usize>],
+    outputs: Option<&[&str]>,
+    int8: super::int8linear::Int8Policy,
+) -> Result<Plan> {
     tract_settings();
     let mut model = tract_onnx::onnx()
         .model_for_path(path)
@@ -189,7 +196,7 @@ fn load_plan(path: &Path, inputs: &[Vec<usize>], outputs: Option<&[&str]>) -> Re
             .select_output_outlets(&outlets)
             .map_err(|e| tract_err(path, "cannot select outputs", e))?;
     }
-    super::optimize::optimize(model)
+    super::optimize::optimize(model, int8)
         .map_err(|e| tract_err(path, "cannot optimise graph", e))?
         .into_runnable()
         .map_err(|e| tract_err(path, "cannot plan graph", e))
@@ -215,7 +222,12 @@ impl Network {
             Ok((bundle.dir().join(&spec.file), spec))
         };
         let (epath, espec) = graph("encoder")?;
-        let encoder = load_plan(&epath, &[espec.inputs[0].shape.clone()], None)?;
+        let encoder = load_plan(
+            &epath,
+            &[espec.inputs[0].shape.clone()],
+            None,
+            opts.int8_kernel,
+        )?;
         let (dpath, dspec) = graph("decoder")?;
         let dec_inputs: Vec<Vec<usize>> = dspec.inputs.iter().map(|t| t.shape.clone()).collect();
         let tokens_shape = &espec.outputs[0].shape;
@@ -239,7 +251,7 @@ impl Network {
                     || (opts.pointmap && matches!(*n, "hooks1" | "hooks2"))
             })
             .collect();
-        let decoder = load_plan(&dpath, &dec_inputs, Some(&read))?;
+        let decoder = load_plan(&dpath, &dec_inputs, Some(&read), opts.int8_kernel)?;
         let pos = |name: &str| read.iter().position(|n| *n == name);
         let desc1 = pos("desc1").expect("validated by Bundle::open");
         let desc1_shape = &dspec
@@ -270,7 +282,7 @@ impl Network {
                 ));
             }
             let shapes: Vec<Vec<usize>> = pspec.inputs.iter().map(|t| t.shape.clone()).collect();
-            Some(load_plan(&pmpath, &shapes, None)?)
+            Some(load_plan(&pmpath, &shapes, None, opts.int8_kernel)?)
         } else {
             None
         };
@@ -491,13 +503,20 @@ mod tests {
         assert_eq!(out.values.len(), 3, "desc1, desc2, vis1");
         assert!(net.index.hooks1.is_none() && net.index.hooks2.is_none());
 
-        let with_pointmap = Network::load_with(&bundle, LoadOptions { pointmap: true }).unwrap();
+        let with_pointmap = Network::load_with(
+            &bundle,
+            LoadOptions {
+                pointmap: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let out3 = with_pointmap.decode(&a, &b).unwrap();
         assert_eq!(out3.values.len(), 5, "desc1, desc2, vis1, hooks1, hooks2");
 
         let dspec = &bundle.manifest().graphs["decoder"];
         let shapes: Vec<Vec<usize>> = dspec.inputs.iter().map(|t| t.shape.clone()).collect();
-        let full = load_plan(&dir.join(&dspec.file), &shapes, None).unwrap();
+        let full = load_plan(&dir.join(&dspec.file), &shapes, None, Default::default()).unwrap();
         let all = full.run(tvec!(a.0.clone(), b.0.clone())).unwrap();
         assert_eq!(all.len(), dspec.outputs.len());
         let by_name = |name: &str| {

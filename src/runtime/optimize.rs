@@ -10,6 +10,8 @@
 use std::collections::HashMap;
 
 use tract_onnx::prelude::*;
+
+use super::int8linear::Int8Policy;
 use tract_onnx::tract_core::ops::konst::Const;
 use tract_onnx::tract_core::ops::source::TypedSource;
 use tract_onnx::tract_core::prelude::tract_data::TooEarly;
@@ -76,16 +78,19 @@ pub fn fold_constants(model: &mut TypedModel) -> TractResult<usize> {
 }
 
 /// Turns a parsed ONNX graph (input facts set) into the optimised model the runtime plans:
-/// [`fold_constants`], the int8 fusions of `qops`, tract's declutter, another fold, our f32
+/// [`fold_constants`], the int8 fusions of `qops` and the int8 kernel choice
+/// (`int8linear`), tract's declutter, another fold, our f32
 /// matmuls against constant weights (`sgemm`, AVX-512 CPUs), tract's codegen, and a last fold
 /// for anything the codegen derived from weights.
-pub fn optimize(model: InferenceModel) -> TractResult<TypedModel> {
+pub fn optimize(model: InferenceModel, int8: Int8Policy) -> TractResult<TypedModel> {
     let mut model = model.into_typed()?;
     // Weights as plain constants first (f16 casts, int8 dequantisation, broadcast axes), so
     // the int8 patterns below see their constant operands.
     fold_constants(&mut model)?;
     if super::qops::fuse_dynquant(&mut model)? > 0 {
         super::qops::fuse_rescale(&mut model)?;
+        // Each int8 layer to the kernel measured fastest here (ours, tract's, or f32).
+        super::int8linear::swap_int8_layers(&mut model, int8)?;
     }
     model.declutter()?;
     if fold_constants(&mut model)? > 0 {

@@ -34,7 +34,7 @@ pub struct Rescale {
 /// `1.5 * 2^23`: adding and subtracting it rounds an f32 of magnitude below 2^22 to the
 /// nearest integer, ties to even (IEEE default rounding), in plain arithmetic that
 /// vectorises (`f32::round_ties_even` is a libm call on baseline x86-64).
-const ROUND_MAGIC: f32 = 12_582_912.0;
+pub(crate) const ROUND_MAGIC: f32 = 12_582_912.0;
 
 /// One row of [`DynQuant`]: quantises `x` into `q` with `scale`.
 #[inline(always)]
@@ -73,6 +73,8 @@ fn rescale_row(acc: &[i32], ws: &[f32], scale: f32, bias: Option<&[f32]>, y: &mu
         }
     }
 }
+
+pub(crate) use kernels::quantize_rows;
 
 /// The kernels, compiled once for the baseline and once for AVX2 (the same code, which the
 /// compiler vectorises 4 or 8 lanes wide); chosen by CPU features at run time.
@@ -216,7 +218,13 @@ mod kernels {
         rescale_rows_scalar(acc, np, ws, scales, bias, y, n)
     }
 
-    pub fn quantize_rows(x: &[f32], q: &mut [i8], k: usize, per_token: bool, scales: &mut [f32]) {
+    pub(crate) fn quantize_rows(
+        x: &[f32],
+        q: &mut [i8],
+        k: usize,
+        per_token: bool,
+        scales: &mut [f32],
+    ) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 is present (checked just above).
@@ -377,8 +385,9 @@ fn int8_prefixes(model: &TypedModel) -> Vec<String> {
         .collect()
 }
 
-fn find<'m>(model: &'m TypedModel, name: &str) -> Option<&'m TypedNode> {
-    model.nodes.iter().find(|n| n.name == name)
+/// Nodes by name (one pass), for the pattern lookups below.
+fn by_name(model: &TypedModel) -> std::collections::HashMap<&str, &TypedNode> {
+    model.nodes.iter().map(|n| (n.name.as_str(), n)).collect()
 }
 
 /// Swaps each activation-quantisation chain of `pointst3r quantize --to int8` (found by its
@@ -386,13 +395,18 @@ fn find<'m>(model: &'m TypedModel, name: &str) -> Option<&'m TypedNode> {
 /// declutter, which would rename the chain. Returns how many were fused.
 pub fn fuse_dynquant(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
+    // One patch for every layer, one compaction (a compaction per layer made the int8
+    // bundles' load ~2x the fp32 one's).
+    let mut patch = TypedModelPatch::default();
+    let names = by_name(model);
+    let find = |name: &str| names.get(name).copied();
     for p in int8_prefixes(model) {
         let t = |s: &str| format!("{p}.q.{s}");
         let (Some(abs), Some(amax), Some(xq), Some(scale)) = (
-            find(model, &t("abs")).filter(|n| n.op.name() == "Abs"),
-            find(model, &t("amax")),
-            find(model, &t("xq")).filter(|n| n.op.name() == "Cast"),
-            find(model, &t("scale")),
+            find(&t("abs")).filter(|n| n.op.name() == "Abs"),
+            find(&t("amax")),
+            find(&t("xq")).filter(|n| n.op.name() == "Cast"),
+            find(&t("scale")),
         ) else {
             continue;
         };
@@ -406,14 +420,16 @@ pub fn fuse_dynquant(model: &mut TypedModel) -> TractResult<usize> {
             .iter()
             .any(|d| !d.is_one());
         let (x, xq_id, scale_id) = (abs.inputs[0], xq.id, scale.id);
-        let mut patch = TypedModelPatch::default();
         let xw = patch.tap_model(model, x)?;
         let outs = patch.wire_node(t("dynquant"), DynQuant { per_token }, &[xw])?;
         patch.shunt_outside(model, xq_id.into(), outs[0])?;
         patch.shunt_outside(model, scale_id.into(), outs[1])?;
+        fused += 1;
+    }
+    drop(names);
+    if fused > 0 {
         patch.apply(model)?;
         *model = std::mem::take(model).into_compact()?;
-        fused += 1;
     }
     Ok(fused)
 }
@@ -447,9 +463,12 @@ fn single_succ<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<&'m TypedN
 /// `optimize::fold_constants` (operands as plain constants). Returns how many were fused.
 pub fn fuse_rescale(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
+    let mut patch = TypedModelPatch::default();
+    let names = by_name(model);
+    let find = |name: &str| names.get(name).copied();
     for p in int8_prefixes(model) {
         let t = |s: &str| format!("{p}.q.{s}");
-        let Some(accf) = find(model, &t("accf")).filter(|n| n.op.name() == "Cast") else {
+        let Some(accf) = find(&t("accf")).filter(|n| n.op.name() == "Cast") else {
             continue;
         };
         let acc = accf.inputs[0];
@@ -490,7 +509,6 @@ pub fn fuse_rescale(model: &mut TypedModel) -> TractResult<usize> {
         if ws.len() < out_n {
             continue;
         }
-        let mut patch = TypedModelPatch::default();
         let mut inputs = vec![
             patch.tap_model(model, acc)?,
             patch.add_const(t("ws1d"), ws)?,
@@ -502,9 +520,12 @@ pub fn fuse_rescale(model: &mut TypedModel) -> TractResult<usize> {
         }
         let r = patch.wire_node(t("rescale"), Rescale { out_n, has_bias }, &inputs)?[0];
         patch.shunt_outside(model, out_id.into(), r)?;
+        fused += 1;
+    }
+    drop(names);
+    if fused > 0 {
         patch.apply(model)?;
         *model = std::mem::take(model).into_compact()?;
-        fused += 1;
     }
     Ok(fused)
 }

@@ -115,6 +115,7 @@ impl TrackerOptions {
     pub fn load_options(&self) -> LoadOptions {
         LoadOptions {
             pointmap: self.three_d,
+            ..Default::default()
         }
     }
 }
