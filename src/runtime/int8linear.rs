@@ -33,7 +33,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 use super::i8gemm::{gemm_packed, quantize_pack, I8Isa, PackedI8};
-use super::qops::{quantize_rows, DynQuant, Rescale};
+use super::qops::{DynQuant, Rescale};
 
 /// The code that runs one int8 layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -542,12 +542,15 @@ fn cache_path() -> Option<PathBuf> {
     }
 }
 
+/// Bumped whenever a kernel of ours changes speed: older measurements are then ignored.
+const KERNELS_VERSION: u32 = 1;
+
 /// What the cache is keyed by: a measurement holds for this CPU model and features, this
-/// tract and this crate (whose kernels it timed).
+/// tract and this crate's kernels (whose speed it timed).
 fn cpu_key() -> String {
     let f = super::cpu::CpuFeatures::detect();
     format!(
-        "{} | {} | tract {} | pointst3r {}",
+        "{} | {} | tract {} | pointst3r {} kernels v{KERNELS_VERSION}",
         super::cpu::cpu_name(),
         f.summary(),
         super::cpu::TRACT_VERSION,
@@ -714,4 +717,64 @@ pub fn swap_int8_layers(
         c.extend(choices.iter().cloned());
     }
     Ok(choices)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn policy_values_parse_or_are_refused() {
+        assert_eq!(Int8Policy::parse("measure"), Ok(Int8Policy::Measure));
+        assert_eq!(Int8Policy::parse(""), Ok(Int8Policy::Measure));
+        assert_eq!(
+            Int8Policy::parse("tract"),
+            Ok(Int8Policy::Force(Int8Kernel::Tract))
+        );
+        assert_eq!(
+            Int8Policy::parse("f32"),
+            Ok(Int8Policy::Force(Int8Kernel::F32))
+        );
+        assert_eq!(
+            Int8Policy::parse("avx2"),
+            Ok(Int8Policy::Force(Int8Kernel::Ours(I8Isa::Avx2)))
+        );
+        let e = Int8Policy::parse("fast").unwrap_err();
+        assert!(
+            e.contains("POINTST3R_INT8_KERNEL") && e.contains("avx512bw"),
+            "{e}"
+        );
+        // Every kernel's cache name reads back as itself.
+        for k in [
+            Int8Kernel::Tract,
+            Int8Kernel::F32,
+            Int8Kernel::Ours(I8Isa::Scalar),
+            Int8Kernel::Ours(I8Isa::Avx2),
+            Int8Kernel::Ours(I8Isa::Avx512bw),
+        ] {
+            assert_eq!(Int8Kernel::parse(&k.name()), Some(k));
+        }
+        // A kernel this CPU lacks cannot be forced.
+        for isa in [I8Isa::Avx2, I8Isa::Avx512bw] {
+            let r = Int8Policy::Force(Int8Kernel::Ours(isa)).resolve();
+            assert_eq!(r.is_ok(), isa.available());
+        }
+    }
+
+    #[test]
+    fn a_corrupt_or_missing_cache_reads_as_empty() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.json");
+        assert!(read_cache(&p).is_empty());
+        std::fs::write(&p, "[1, 2").unwrap();
+        assert!(read_cache(&p).is_empty());
+        let mut c = Cache::default();
+        c.entry("cpu".into())
+            .or_default()
+            .insert("1x2x3".into(), "f32-dequantised".into());
+        write_cache(&p, &c);
+        assert_eq!(read_cache(&p), c);
+        // No temporary file is left beside it.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
 }
