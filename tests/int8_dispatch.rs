@@ -45,6 +45,27 @@ fn kernels_are_measured_cached_and_forced() {
     assert!(!shapes.as_object().unwrap().is_empty());
     drop(net);
 
+    // Entries of this CPU from another tract / kernel version are dropped when the cache is
+    // written again; another CPU's stay.
+    let prefix = format!(
+        "{} | {}",
+        pointst3r::runtime::cpu::cpu_name(),
+        pointst3r::runtime::cpu::CpuFeatures::detect().summary()
+    );
+    let stale = format!("{prefix} | tract 0.0.1 | pointst3r 0.0.1 kernels v0");
+    let seeded = serde_json::json!({
+        stale.clone(): {"1x2x3": "tract-int8"},
+        "Another CPU | x86_64 | tract 0.23.10 | pointst3r 0.1.0 kernels v1": {"1x2x3": "f32-dequantised"},
+    });
+    std::fs::write(&cache, seeded.to_string()).unwrap();
+    pointst3r::runtime::int8linear::forget_measurements();
+    Network::load(&bundle).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cache).unwrap()).unwrap();
+    let keys: Vec<&String> = json.as_object().unwrap().keys().collect();
+    assert_eq!(keys.len(), 2, "{keys:?}");
+    assert!(!keys.contains(&&stale) && keys.iter().any(|k| k.starts_with("Another CPU")));
+
     // A corrupt cache file is replaced by a valid one (forgetting this process's results
     // first, so the load must measure again).
     std::fs::write(&cache, b"{ not json").unwrap();

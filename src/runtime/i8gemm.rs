@@ -607,12 +607,12 @@ mod x86 {
             } else {
                 scales[0]
             });
-            for h in 0..2 {
+            for (h, &acc_h) in acc_r.iter().enumerate() {
                 // SAFETY: corr / scale / bias are padded to whole panels.
                 let v = unsafe {
                     let corr = _mm256_loadu_si256(w.corr.as_ptr().add(c0 + 8 * h) as *const _);
                     let scale = _mm256_loadu_ps(w.scale.as_ptr().add(c0 + 8 * h));
-                    let f = _mm256_cvtepi32_ps(_mm256_sub_epi32(acc_r[h], corr));
+                    let f = _mm256_cvtepi32_ps(_mm256_sub_epi32(acc_h, corr));
                     let v = _mm256_mul_ps(_mm256_mul_ps(f, scale), s);
                     match &w.bias {
                         Some(b) => _mm256_add_ps(v, _mm256_loadu_ps(b.as_ptr().add(c0 + 8 * h))),
@@ -660,6 +660,7 @@ mod tests {
     }
 
     /// The definition, in i64: `sum_k q w7` then the rescale.
+    #[allow(clippy::too_many_arguments)]
     fn naive(
         q: &[i8],
         m: usize,
@@ -685,6 +686,7 @@ mod tests {
         y
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn run(
         isa: I8Isa,
         q: &[i8],

@@ -710,6 +710,9 @@ pub fn swap_int8_layers(
     *model = std::mem::take(model).into_compact()?;
     if cache_dirty {
         if let Some(p) = &path {
+            // Entries of this CPU from other tract / kernel versions are stale: dropped.
+            let cpu = key.split(" | tract ").next().unwrap_or(&key).to_string();
+            cache.retain(|k, _| *k == key || !k.starts_with(&cpu));
             write_cache(p, &cache);
         }
     }
