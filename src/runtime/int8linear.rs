@@ -655,10 +655,16 @@ pub fn swap_int8_layers(
                         let mut best = (f64::INFINITY, Int8Kernel::Tract);
                         let mut notes = Vec::new();
                         for c in candidates() {
-                            let t = time_candidate(layer, c, rows, best.0)?;
-                            notes.push(format!("{} {:.2} ms", c.name(), t * 1e3));
-                            if t < best.0 {
-                                best = (t, c);
+                            // A candidate that cannot be built here is passed over (the
+                            // graph as it is, tract's, stays the fallback).
+                            match time_candidate(layer, c, rows, best.0) {
+                                Ok(t) => {
+                                    notes.push(format!("{} {:.2} ms", c.name(), t * 1e3));
+                                    if t < best.0 {
+                                        best = (t, c);
+                                    }
+                                }
+                                Err(e) => notes.push(format!("{} failed ({e})", c.name())),
                             }
                         }
                         if let Ok(mut m) = MEASURED.lock() {
