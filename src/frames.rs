@@ -28,8 +28,7 @@ fn is_image(p: &Path) -> bool {
 }
 
 fn read_image(p: &Path) -> Result<RgbImage> {
-    let img = image::open(p).map_err(|e| Error::format(p, format!("cannot decode image: {e}")))?;
-    Ok(img.to_rgb8())
+    crate::imageio::read_rgb(p)
 }
 
 fn ffmpeg_missing(tool: &str, path: &Path, e: std::io::Error) -> Error {

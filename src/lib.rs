@@ -8,6 +8,7 @@ pub mod data;
 pub mod error;
 pub mod eval;
 pub mod frames;
+pub mod imageio;
 pub mod matcher;
 pub mod metrics;
 pub mod npz;

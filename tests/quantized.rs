@@ -14,9 +14,7 @@ fn root() -> PathBuf {
 }
 
 fn clip_frame(i: usize) -> image::RgbImage {
-    image::open(root().join(format!("assets/clip/{i:05}.jpg")))
-        .unwrap()
-        .to_rgb8()
+    pointst3r::imageio::read_rgb(&root().join(format!("assets/clip/{i:05}.jpg"))).unwrap()
 }
 
 fn pair(net: &Network) -> PairOutputs {

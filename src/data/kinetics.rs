@@ -119,11 +119,7 @@ pub(crate) fn jpeg_frames(path: &Path, field: &str, v: &Value) -> Result<Vec<Byt
 
 /// (width, height) of an encoded image, from its header.
 pub(crate) fn encoded_size(path: &Path, field: &str, img: &[u8]) -> Result<(u32, u32)> {
-    image::ImageReader::new(std::io::Cursor::new(img))
-        .with_guessed_format()
-        .map_err(|e| Error::field(path, field, e.to_string()))?
-        .into_dimensions()
-        .map_err(|e| Error::field(path, field, format!("not a readable image: {e}")))
+    crate::imageio::decoded_size(img).map_err(|e| Error::field(path, field, e))
 }
 
 fn load_video(path: &Path, name: &str, rec: &Value) -> Result<Video> {

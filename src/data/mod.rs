@@ -132,12 +132,9 @@ impl Frames {
                 image::RgbImage::from_raw(w, h, bytes.to_vec())
                     .ok_or_else(|| Error::field(source, "video", "frame data truncated"))?
             }
-            Frames::Encoded { images, .. } => image::load_from_memory(&images[t])
-                .map_err(|e| Error::field(source, format!("video[{t}]"), e.to_string()))?
-                .to_rgb8(),
-            Frames::Files { paths, .. } => image::open(&paths[t])
-                .map_err(|e| Error::format(&paths[t], e.to_string()))?
-                .to_rgb8(),
+            Frames::Encoded { images, .. } => crate::imageio::decode_rgb(&images[t])
+                .map_err(|e| Error::field(source, format!("video[{t}]"), e))?,
+            Frames::Files { paths, .. } => crate::imageio::read_rgb(&paths[t])?,
         };
         if img.dimensions() != (w, h) {
             return Err(Error::field(
