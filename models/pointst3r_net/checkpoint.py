@@ -7,6 +7,8 @@ A shape mismatch is refused with the key and both shapes named.
 """
 from __future__ import annotations
 
+import ast
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,23 +46,132 @@ class LoadReport:
         return "\n".join(lines)
 
 
+# Constructor arguments of AsymmetricMASt3R / AsymmetricCroCo3DStereo / CroCoNet. Each one that
+# changes what the network computes is either carried into NetConfig (model_config_overrides)
+# or refused with its name; the rest only matter to training or to other input shapes.
+_DIM_ARGS = ("enc_embed_dim", "enc_depth", "enc_num_heads", "dec_embed_dim", "dec_depth", "dec_num_heads")
+_NO_EFFECT_ARGS = {
+    "freeze": "training only (which parameters are frozen)",
+    "landscape_only": "portrait inputs only (bundles are landscape)",
+}
+_KNOWN_ARGS = set(_DIM_ARGS) | set(_NO_EFFECT_ARGS) | {
+    "output_mode", "head_type", "pos_embed", "patch_embed_cls", "img_size", "depth_mode", "conf_mode",
+    "desc_conf_mode", "two_confs", "patch_size", "mlp_ratio", "norm_im2_in_dec", "desc_mode",
+}
+
+
+def _literal(node, arg):
+    """ast.literal_eval that also knows the ``inf`` the official strings use."""
+    if isinstance(node, ast.Name) and node.id == "inf":
+        return math.inf
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+        v = _literal(node.operand, arg)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return -v if isinstance(node.op, ast.USub) else v
+    if isinstance(node, (ast.Tuple, ast.List)):
+        return tuple(_literal(e, arg) for e in node.elts)
+    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float, str, bool, type(None))):
+        return node.value
+    raise CheckpointError(f"model argument {arg}: cannot read the value {ast.unparse(node)!r}")
+
+
 def parse_model_args(s: str) -> dict:
-    """Parse the constructor string ``ckpt['args'].model`` ("AsymmetricMASt3R(pos_embed='RoPE100', ...)")."""
-    out = {}
-    for key in ("enc_embed_dim", "enc_depth", "enc_num_heads", "dec_embed_dim", "dec_depth", "dec_num_heads"):
-        m = re.search(rf"\b{key}\s*=\s*(\d+)", s)
-        if m:
-            out[key] = int(m.group(1))
-    for key in ("output_mode", "head_type", "pos_embed", "patch_embed_cls"):
-        m = re.search(rf"\b{key}\s*=\s*['\"]([^'\"]+)['\"]", s)
-        if m:
-            out[key] = m.group(1)
-    m = re.search(r"\bimg_size\s*=\s*\((\d+)\s*,\s*(\d+)\)", s)
-    if m:
-        out["img_size"] = (int(m.group(1)), int(m.group(2)))
+    """Parse the constructor string ``ckpt['args'].model``, e.g. "AsymmetricMASt3R(pos_embed=
+    'RoPE100', ..., desc_conf_mode=('exp', 0, inf))", into {argument: value} (tuples stay tuples,
+    ``inf`` is math.inf), with "output" = parse_output_mode(output_mode) added."""
+    try:
+        tree = ast.parse(s.strip(), mode="eval").body
+    except SyntaxError as e:
+        raise CheckpointError(f"model string {s!r} is not a constructor call: {e.msg}") from None
+    if not isinstance(tree, ast.Call):
+        raise CheckpointError(f"model string {s!r} is not a constructor call")
+    if tree.args:
+        raise CheckpointError(f"model string {s!r}: positional arguments are not understood")
+    out = {"class": ast.unparse(tree.func)}
+    for kw in tree.keywords:
+        if kw.arg is None:
+            raise CheckpointError(f"model string {s!r}: **kwargs are not understood")
+        out[kw.arg] = _literal(kw.value, kw.arg)
     if "output_mode" in out:
-        out["output"] = parse_output_mode(out["output_mode"])
+        try:
+            out["output"] = parse_output_mode(out["output_mode"])
+        except ValueError as e:
+            raise CheckpointError(f"model argument output_mode: {e}") from None
     return out
+
+
+def _conf_mode(args: dict, key: str, default) -> tuple:
+    v = args.get(key, default)
+    ok = (isinstance(v, tuple) and len(v) == 3 and v[0] in ("exp", "sigmoid")
+          and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v[1:]))
+    if not ok or not v[1] < v[2] or math.isinf(v[1]) or (v[0] == "sigmoid" and math.isinf(v[2])):
+        raise CheckpointError(
+            f"model argument {key}={v!r} is not supported: expected ('exp', vmin, vmax) or "
+            f"('sigmoid', vmin, vmax) with a finite vmin < vmax")
+    return (v[0], float(v[1]), float(v[2]))
+
+
+def model_config_overrides(args: dict) -> dict:
+    """NetConfig fields from the parsed constructor arguments: every argument that changes what
+    the network computes is honoured here or refused (CheckpointError naming it). Sizes (dims,
+    depths, heads, descriptor width) are checked against the chosen config by
+    check_args_against_config."""
+    unknown = sorted(k for k in args if k not in _KNOWN_ARGS | {"class", "output", "config"})
+    if unknown:
+        raise CheckpointError(
+            f"model argument{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} not understood: "
+            "refusing to guess what the network computes")
+    over = {}
+    pe = args.get("pos_embed", "RoPE100")
+    m = re.fullmatch(r"RoPE(\d+(?:\.\d+)?)", str(pe))
+    if not m:
+        raise CheckpointError(
+            f"model argument pos_embed={pe!r} is not supported: only RoPE2D ('RoPE<freq>', e.g. 'RoPE100')")
+    over["rope_freq"] = float(m.group(1))
+    pec = args.get("patch_embed_cls", "PatchEmbedDust3R")
+    if pec not in ("PatchEmbedDust3R", "ManyAR_PatchEmbed"):
+        raise CheckpointError(
+            f"model argument patch_embed_cls={pec!r} is not supported: 'PatchEmbedDust3R' or "
+            "'ManyAR_PatchEmbed' (the same for landscape inputs)")
+    ht = args.get("head_type", "catmlp+dpt")
+    if ht != "catmlp+dpt":
+        raise CheckpointError(
+            f"model argument head_type={ht!r} is not supported: only MASt3R's 'catmlp+dpt' (pointmap and "
+            "descriptor heads; DUSt3R's 'dpt' / 'linear' heads give no descriptors to match)")
+    dm = args.get("depth_mode", ("exp", -math.inf, math.inf))
+    if not (isinstance(dm, tuple) and len(dm) == 3 and dm[0] in ("exp", "square", "linear")
+            and dm[1] == -math.inf and dm[2] == math.inf):
+        raise CheckpointError(
+            f"model argument depth_mode={dm!r} is not supported: ('exp' | 'square' | 'linear', -inf, inf)")
+    over["depth_mode"] = dm[0]
+    over["conf_mode"] = _conf_mode(args, "conf_mode", ("exp", 1, math.inf))
+    # The official head: desc_conf_mode left out means conf_mode (1 + exp with the defaults).
+    over["desc_conf_mode"] = _conf_mode(args, "desc_conf_mode", over["conf_mode"]) \
+        if "desc_conf_mode" in args else over["conf_mode"]
+    if args.get("two_confs", False) is not True:
+        raise CheckpointError(
+            f"model argument two_confs={args.get('two_confs', False)!r} is not supported: the descriptor "
+            "head must have its own confidence channel (two_confs=True, as every MASt3R checkpoint)")
+    for key, want in (("patch_size", 16), ("mlp_ratio", 4), ("norm_im2_in_dec", True), ("desc_mode", "norm")):
+        if key in args and args[key] != want:
+            raise CheckpointError(f"model argument {key}={args[key]!r} is not supported: only {want!r}")
+    if "img_size" in args:
+        v = args["img_size"]
+        if isinstance(v, int) and not isinstance(v, bool):
+            v = (v, v)
+        if not (isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, int) and x > 0 for x in v)):
+            raise CheckpointError(f"model argument img_size={args['img_size']!r}: expected (height, width)")
+        args["img_size"] = v
+    return over
+
+
+def check_export_size(args: dict, cfg: NetConfig) -> None:
+    """An input larger than the checkpoint's img_size (its largest training size) is refused."""
+    v = args.get("img_size")
+    if v is not None and (cfg.height > v[0] or cfg.width > v[1]):
+        raise CheckpointError(
+            f"model argument img_size={v}: the checkpoint was made for inputs up to {v[1]}x{v[0]}, "
+            f"the bundle would be {cfg.width}x{cfg.height}")
 
 
 def read_checkpoint(path) -> tuple[dict, dict]:
@@ -120,6 +231,8 @@ def normalise_keys(sd: dict) -> tuple[dict, list, list]:
 
 
 def check_args_against_config(args: dict, cfg: NetConfig) -> None:
+    """The parsed constructor arguments against the model they load into: sizes, then every
+    computation-changing argument (model_config_overrides), then the input size (img_size)."""
     pairs = [("enc_embed_dim", cfg.enc_dim), ("enc_depth", cfg.enc_depth), ("enc_num_heads", cfg.enc_heads),
              ("dec_embed_dim", cfg.dec_dim), ("dec_depth", cfg.dec_depth), ("dec_num_heads", cfg.dec_heads)]
     for key, want in pairs:
@@ -128,6 +241,13 @@ def check_args_against_config(args: dict, cfg: NetConfig) -> None:
     out = args.get("output")
     if out and out["desc_dim"] != cfg.local_feat_dim:
         raise CheckpointError(f"checkpoint output_mode {args['output_mode']!r}: desc dim {out['desc_dim']} != {cfg.local_feat_dim}")
+    if set(args) - {"config"}:
+        over = model_config_overrides(args)
+        for key, want in over.items():
+            if getattr(cfg, key) != want:
+                raise CheckpointError(f"checkpoint args give {key}={want!r} but config {cfg.name!r} has "
+                                      f"{getattr(cfg, key)!r} (build the config with model_config_overrides)")
+        check_export_size(args, cfg)
 
 
 def load_state_dict_into(model: torch.nn.Module, sd: dict, *, strict: bool = True, args: dict | None = None) -> LoadReport:
@@ -191,7 +311,14 @@ def model_args_string(cfg: NetConfig) -> str:
     return (
         f"AsymmetricMASt3R(pos_embed='RoPE{int(cfg.rope_freq)}', patch_embed_cls='PatchEmbedDust3R', "
         f"img_size=({cfg.width}, {cfg.width}), head_type='catmlp+dpt', output_mode='{cfg.output_mode}', "
-        f"depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), enc_embed_dim={cfg.enc_dim}, "
+        f"depth_mode=('{cfg.depth_mode}', -inf, inf), conf_mode={_mode_text(cfg.conf_mode)}, enc_embed_dim={cfg.enc_dim}, "
         f"enc_depth={cfg.enc_depth}, enc_num_heads={cfg.enc_heads}, dec_embed_dim={cfg.dec_dim}, "
-        f"dec_depth={cfg.dec_depth}, dec_num_heads={cfg.dec_heads}, two_confs=True, desc_conf_mode=('exp', 0, inf))"
+        f"dec_depth={cfg.dec_depth}, dec_num_heads={cfg.dec_heads}, two_confs=True, "
+        f"desc_conf_mode={_mode_text(cfg.desc_conf_mode)})"
     )
+
+
+def _mode_text(mode) -> str:
+    kind, vmin, vmax = mode
+    num = lambda x: "inf" if x == math.inf else ("-inf" if x == -math.inf else f"{x:g}")  # noqa: E731
+    return f"('{kind}', {num(vmin)}, {num(vmax)})"

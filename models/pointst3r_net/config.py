@@ -1,7 +1,10 @@
 """Network configurations (sizes) for the PointSt3R / MASt3R architecture."""
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, replace
+
+INF = math.inf
 
 
 @dataclass(frozen=True)
@@ -26,6 +29,14 @@ class NetConfig:
     has_vis: bool = True
     rope_freq: float = 100.0
     ln_eps: float = 1e-6
+    # Output post-processing, as the official constructor arguments name it (see
+    # checkpoint.model_config_overrides): pts3d = xyz/|xyz| * f(|xyz|) with f from depth_mode
+    # ('exp': expm1, 'square': d^2, 'linear': xyz as is); the confidences are
+    # (kind, vmin, vmax): 'exp' -> vmin + min(exp(x), vmax - vmin), 'sigmoid' ->
+    # vmin + (vmax - vmin) * sigmoid(x).
+    depth_mode: str = "exp"
+    conf_mode: tuple = ("exp", 1.0, INF)
+    desc_conf_mode: tuple = ("exp", 0.0, INF)
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -60,13 +71,41 @@ class NetConfig:
                 raise ValueError(f"{what} head dim {dim // heads} must be a multiple of 4 for RoPE2D")
         if self.dec_depth < 4:
             raise ValueError("dec_depth must be >= 4 (DPT hooks at depth*2/4, depth*3/4, depth)")
+        if self.depth_mode not in ("exp", "square", "linear"):
+            raise ValueError(f"depth_mode {self.depth_mode!r}: expected 'exp', 'square' or 'linear'")
+        for what, (kind, vmin, vmax) in (("conf_mode", self.conf_mode), ("desc_conf_mode", self.desc_conf_mode)):
+            if kind not in ("exp", "sigmoid") or not vmin < vmax or math.isinf(vmin):
+                raise ValueError(f"{what} {(kind, vmin, vmax)}: expected ('exp' | 'sigmoid', vmin, vmax), vmin < vmax")
+            if kind == "sigmoid" and math.isinf(vmax):
+                raise ValueError(f"{what} {(kind, vmin, vmax)}: 'sigmoid' needs a finite vmax")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["dpt_layer_dims"] = list(self.dpt_layer_dims)
         d["hooks"] = self.hooks
         d["output_mode"] = self.output_mode
+        for k in ("conf_mode", "desc_conf_mode"):
+            kind, vmin, vmax = d[k]
+            # JSON has no infinity: an unbounded side is null
+            d[k] = {"kind": kind, "vmin": vmin, "vmax": None if math.isinf(vmax) else vmax}
         return d
+
+    def postprocess_text(self) -> dict:
+        """What the exported graphs apply to the raw head outputs (model.json "postprocess")."""
+
+        def conf(mode):
+            kind, vmin, vmax = mode
+            if kind == "sigmoid":
+                return f"{vmin:g} + {vmax - vmin:g} * sigmoid(x) (applied)"
+            e = "exp(x)" if math.isinf(vmax) else f"min(exp(x), {vmax - vmin:g})"
+            return (f"{vmin:g}+{e}" if vmin else e) + " (applied)"
+
+        depth = {"exp": "xyz/|xyz|*(exp(|xyz|)-1)", "square": "xyz*|xyz|", "linear": "xyz"}[self.depth_mode]
+        return {
+            "desc": "unit L2 (already applied)", "desc_conf": conf(self.desc_conf_mode), "conf": conf(self.conf_mode),
+            "pts3d": f"{depth} (applied); pts3d2 is in view 1's camera frame",
+            "vis": "raw logits: sigmoid(vis1) > 0.5 = query pixel visible in the target view",
+        }
 
 
 FULL = NetConfig(name="full", width=512, height=384)

@@ -189,11 +189,7 @@ def export_bundle(net: PointSt3RNet, out_dir, *, name: str | None = None, source
         "desc_dim": cfg.local_feat_dim,
         "has_vis": cfg.has_vis,
         "outputs_layout": "NHWC (desc [1,H,W,D], pts3d [1,H,W,3]); maps [1,H,W]; pixel (row i, col j) at index [0,i,j]",
-        "postprocess": {
-            "desc": "unit L2 (already applied)", "desc_conf": "exp(x) (applied)", "conf": "1+exp(x) (applied)",
-            "pts3d": "xyz/|xyz|*(exp(|xyz|)-1) (applied); pts3d2 is in view 1's camera frame",
-            "vis": "raw logits: sigmoid(vis1) > 0.5 = query pixel visible in the target view",
-        },
+        "postprocess": cfg.postprocess_text(),
         "precision": "fp32",
         "opset": OPSET,
         "graphs": meta_graphs,
@@ -231,16 +227,26 @@ def main(argv=None):
                     help="without --checkpoint: 'random' draws every weight independently (a stand-in for "
                          "a real checkpoint: view 2's decoder and head differ from view 1's); 'train' is the "
                          "training initialisation (view 2 a copy of view 1, sub-pixel-tied heads)")
+    ap.add_argument("--size", help="input WIDTHxHEIGHT instead of the config's (multiples of 16), e.g. 512x288 "
+                                   "for 16:9 video with the official 512 checkpoints (trained at 512x384, 512x336, "
+                                   "512x288, 512x256, 512x160)")
     ap.add_argument("--graphs", default="encoder,decoder,pointmap")
     ap.add_argument("--force", action="store_true", help="write into a non-empty --out")
     a = ap.parse_args(argv)
     out = Path(a.out)
     if out.exists() and any(out.iterdir()) and not a.force:
         raise SystemExit(f"error: --out {out} is not empty (use --force to overwrite the bundle files)")
+    size = {}
+    if a.size:
+        try:
+            w, h = (int(v) for v in a.size.lower().split("x"))
+        except ValueError:
+            raise SystemExit(f"error: --size {a.size!r}: expected WIDTHxHEIGHT, e.g. 512x288")
+        size = {"width": w, "height": h}
     torch.manual_seed(a.seed)
     source = None
     if a.checkpoint:
-        from .checkpoint import CheckpointError, load_state_dict_into, read_checkpoint
+        from .checkpoint import CheckpointError, load_state_dict_into, model_config_overrides, read_checkpoint
 
         try:
             sd, args = read_checkpoint(a.checkpoint)
@@ -249,7 +255,11 @@ def main(argv=None):
         has_vis = (not a.no_vis) and any(".head_vis." in k for k in sd)
         if "output" in args:
             has_vis = has_vis and args["output"]["vis"]
-        cfg = get_config(a.config, has_vis=has_vis)
+        try:
+            over = model_config_overrides(args) if set(args) - {"config"} else {}
+            cfg = get_config(a.config, has_vis=has_vis, **size, **over)
+        except (CheckpointError, ValueError) as e:
+            raise SystemExit(f"error: {a.checkpoint}: {e}")
         net = build_model(cfg, device="meta")
         try:
             rep = load_state_dict_into(net, sd, args=args)
@@ -257,9 +267,13 @@ def main(argv=None):
             raise SystemExit(f"error: {a.checkpoint}: {e}")
         print(rep.summary())
         source = {"checkpoint": os.path.basename(a.checkpoint), "sha256": sha256_file(Path(a.checkpoint)),
-                  "output_mode": args.get("output_mode")}
+                  "output_mode": args.get("output_mode"), "img_size": args.get("img_size"),
+                  "patch_embed_cls": args.get("patch_embed_cls")}
     else:
-        cfg = get_config(a.config, has_vis=not a.no_vis)
+        try:
+            cfg = get_config(a.config, has_vis=not a.no_vis, **size)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}")
         net = build_model(cfg, init=a.init)
         source = {"checkpoint": None, "note": f"random initialisation ({a.init}), seed {a.seed}"}
     meta = export_bundle(net, out, name=a.name, source=source, graphs=tuple(a.graphs.split(",")))

@@ -276,6 +276,19 @@ class DPTAdapter(nn.Module):
         return self.head(p1)
 
 
+def reg_conf(x: torch.Tensor, mode: tuple) -> torch.Tensor:
+    """A confidence map from its raw channel, as the official ``reg_dense_conf`` (mode =
+    (kind, vmin, vmax)): 'exp' -> vmin + exp(x) clipped at vmax - vmin, 'sigmoid' ->
+    vmin + (vmax - vmin) * sigmoid(x). A zero vmin and an infinite vmax add no node."""
+    kind, vmin, vmax = mode
+    if kind == "sigmoid":
+        return (vmax - vmin) * torch.sigmoid(x) + vmin
+    y = torch.exp(x)
+    if not math.isinf(vmax):
+        y = y.clamp(max=vmax - vmin)
+    return vmin + y if vmin else y
+
+
 def pixel_shuffle(x: torch.Tensor, r: int, grid_h: int, grid_w: int) -> torch.Tensor:
     """[B, N, C*r*r] tokens (row-major grid) -> [B, C, grid_h*r, grid_w*r].
 
@@ -318,7 +331,7 @@ class Head(nn.Module):
         lf = lf.permute(0, 2, 3, 1)
         d = lf[..., : cfg.local_feat_dim]
         desc = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
-        desc_conf = torch.exp(lf[..., cfg.local_feat_dim])
+        desc_conf = reg_conf(lf[..., cfg.local_feat_dim], cfg.desc_conf_mode)
         vis = None
         if cfg.has_vis:
             vis = pixel_shuffle(self.head_vis(cat), cfg.patch, gh, gw)[:, 0]
@@ -361,7 +374,7 @@ class Head(nn.Module):
         d = d / torch.sqrt((d * d).mean(dim=-1, keepdim=True) + tiny) * (1.0 / math.sqrt(dd))
         desc = d.reshape(B, gh * r, gw * r, dd)
         conf = F.linear(hid, w[dd * r2 :], b[dd * r2 :]).reshape(B, gh, gw, r, r)
-        desc_conf = torch.exp(conf.transpose(2, 3).reshape(B, gh * r, gw * r))
+        desc_conf = reg_conf(conf.transpose(2, 3).reshape(B, gh * r, gw * r), cfg.desc_conf_mode)
         vis = None
         if cfg.has_vis:
             vis = pixel_shuffle(self.head_vis(cat), cfg.patch, gh, gw)[:, 0]
@@ -373,9 +386,16 @@ class Head(nn.Module):
         out = self.dpt(hooks, gh, gw).permute(0, 2, 3, 1)
         xyz = out[..., 0:3]
         d = torch.linalg.vector_norm(xyz, dim=-1, keepdim=True)
-        e = (torch.exp(d) - 1.0) if onnx_friendly else torch.expm1(d)
-        pts3d = xyz / d.clamp(min=1e-8) * e
-        conf = 1.0 + torch.exp(out[..., 3])
+        mode = self.cfg.depth_mode
+        if mode == "linear":
+            pts3d = xyz
+        else:
+            if mode == "square":
+                e = d * d
+            else:
+                e = (torch.exp(d) - 1.0) if onnx_friendly else torch.expm1(d)
+            pts3d = xyz / d.clamp(min=1e-8) * e
+        conf = reg_conf(out[..., 3], self.cfg.conf_mode)
         return pts3d, conf
 
 

@@ -6,8 +6,8 @@ Coordinates are in model-input pixels with pixel centres at integer coordinates:
 
 Per (query frame q, target frame t) pair, query frame as view 1:
   * query descriptor = bilinear sample of desc_q at the float query point; the point is first
-    clamped to [0, W-1] x [0, H-1] (border clamped; unlike pips2's bilinear_sample2d this keeps
-    full weight on the last row/column);
+    clamped to [0, W-1] x [0, H-1] (border clamped; the same values as the copy of pips2's
+    bilinear_sample2d in the paper's scripts, the last row/column and outside points included);
   * cosine similarity with every pixel of desc_t, argmax (first maximum in row-major order)
     -> integer (x, y); no sub-pixel refinement, no reciprocity check, no smoothing;
   * visible = sigmoid(vis_q[int(y), int(x)]) > 0.5 (query view's "visible in the other view"

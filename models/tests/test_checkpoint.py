@@ -1,4 +1,5 @@
 import argparse
+import re
 import time
 
 import pytest
@@ -90,3 +91,104 @@ def test_missing_keys_and_config_mismatch(tmp_path):
     assert args["enc_embed_dim"] == 1024 and args["dec_depth"] == 12
     with pytest.raises(CheckpointError, match="enc_embed_dim=1024"):
         load_state_dict_into(build_model(get_config("small")), net.state_dict(), args=args)
+
+
+# The constructor string of naver/mast3r's README (MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric).
+MAST3R = ("AsymmetricMASt3R(pos_embed='RoPE100', patch_embed_cls='ManyAR_PatchEmbed', img_size=(512, 512), "
+          "head_type='catmlp+dpt', output_mode='pts3d+desc24', depth_mode=('exp', -inf, inf), "
+          "conf_mode=('exp', 1, inf), enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=768, "
+          "dec_depth=12, dec_num_heads=12, two_confs=True, desc_conf_mode=('exp', 0, inf))")
+# PointSt3R's (the MASt3R string with the visibility head in output_mode, landscape_only left to the default).
+POINTST3R = MAST3R.replace("pts3d+desc24'", "pts3d+desc24+vis'").replace(
+    "desc_conf_mode=('exp', 0, inf))", "desc_conf_mode=('exp', 0, inf), landscape_only=False)")
+
+
+def test_official_constructor_strings_are_honoured():
+    from math import inf
+
+    from pointst3r_net.checkpoint import check_args_against_config, model_config_overrides
+
+    for s, vis in ((MAST3R, False), (POINTST3R, True)):
+        args = parse_model_args(s)
+        assert args["class"] == "AsymmetricMASt3R" and args["img_size"] == (512, 512)
+        assert args["depth_mode"] == ("exp", -inf, inf) and args["output"]["vis"] is vis
+        over = model_config_overrides(args)
+        assert over == {"rope_freq": 100.0, "depth_mode": "exp", "conf_mode": ("exp", 1.0, inf),
+                        "desc_conf_mode": ("exp", 0.0, inf)}
+        cfg = get_config("full", has_vis=vis, **over)
+        assert cfg == get_config("full", has_vis=vis)  # the defaults are MASt3R's
+        check_args_against_config(args, cfg)
+        check_args_against_config(args, get_config("full", height=288, **over))
+    # Our own checkpoints' strings round-trip to the config that wrote them.
+    for name in ("tiny", "small", "full"):
+        cfg = get_config(name)
+        assert get_config(name, **model_config_overrides(parse_model_args(model_args_string(cfg)))) == cfg
+
+
+def _variant(old, new):
+    assert old in MAST3R
+    return parse_model_args(MAST3R.replace(old, new))
+
+
+def test_variants_are_carried_into_the_config():
+    from math import inf
+
+    from pointst3r_net.checkpoint import model_config_overrides
+
+    # desc_conf_mode left out: the official head uses conf_mode, i.e. 1 + exp.
+    over = model_config_overrides(_variant(", desc_conf_mode=('exp', 0, inf)", ""))
+    assert over["desc_conf_mode"] == ("exp", 1.0, inf)
+    assert model_config_overrides(_variant("'RoPE100'", "'RoPE10'"))["rope_freq"] == 10.0
+    assert model_config_overrides(_variant("('exp', -inf, inf)", "('square', -inf, inf)"))["depth_mode"] == "square"
+    over = model_config_overrides(_variant("conf_mode=('exp', 1, inf)", "conf_mode=('sigmoid', 0, 1)"))
+    assert over["conf_mode"] == ("sigmoid", 0.0, 1.0) and over["desc_conf_mode"] == ("exp", 0.0, inf)
+    assert model_config_overrides(_variant("'ManyAR_PatchEmbed'", "'PatchEmbedDust3R'"))["rope_freq"] == 100.0
+
+
+@pytest.mark.parametrize("old,new,named", [
+    ("'RoPE100'", "'cosine'", "pos_embed='cosine'"),
+    ("'catmlp+dpt'", "'dpt'", "head_type='dpt'"),
+    ("two_confs=True", "two_confs=False", "two_confs=False"),
+    ("('exp', -inf, inf)", "('exp', 0, inf)", "depth_mode=('exp', 0, inf)"),
+    ("conf_mode=('exp', 1, inf)", "conf_mode=('tanh', 1, inf)", "conf_mode=('tanh', 1, inf)"),
+    ("desc_conf_mode=('exp', 0, inf)", "desc_conf_mode=('sigmoid', 0, inf)", "desc_conf_mode"),
+    ("'ManyAR_PatchEmbed'", "'PatchEmbed'", "patch_embed_cls='PatchEmbed'"),
+    ("two_confs=True", "two_confs=True, wpose=False", "wpose"),
+    ("two_confs=True", "two_confs=True, patch_size=14", "patch_size=14"),
+    ("'pts3d+desc24'", "'pose24'", "output_mode"),
+])
+def test_unsupported_arguments_are_refused_by_name(old, new, named):
+    from pointst3r_net.checkpoint import model_config_overrides
+
+    with pytest.raises(CheckpointError, match=re.escape(named)):
+        model_config_overrides(_variant(old, new))
+
+
+def test_bad_strings_and_sizes_are_refused():
+    from pointst3r_net.checkpoint import check_args_against_config, model_config_overrides
+
+    for s in ("AsymmetricMASt3R(", "not a call", "AsymmetricMASt3R(24)", "M(depth_mode=foo)"):
+        with pytest.raises(CheckpointError):
+            parse_model_args(s)
+    args = _variant("img_size=(512, 512)", "img_size=(224, 224)")
+    with pytest.raises(CheckpointError, match=r"img_size=\(224, 224\).*512x384"):
+        check_args_against_config(args, get_config("full", **model_config_overrides(args)))
+    # A config that does not carry a checkpoint's argument is refused, not silently used.
+    args = _variant(", desc_conf_mode=('exp', 0, inf)", "")
+    with pytest.raises(CheckpointError, match="desc_conf_mode"):
+        check_args_against_config(args, get_config("full"))
+
+
+def test_desc_conf_mode_changes_what_the_network_computes():
+    """The same weights under desc_conf_mode=('exp', 0, inf) and left out (= conf_mode, 1 + exp)."""
+    from math import inf
+
+    torch.manual_seed(0)
+    a = build_model(get_config("tiny")).eval()
+    b = build_model(get_config("tiny", desc_conf_mode=("exp", 1.0, inf))).eval()
+    b.load_state_dict(a.state_dict())
+    img = torch.rand(1, 3, 48, 64) * 2 - 1
+    with torch.no_grad():
+        ra, rb = a(img, img.flip(-1)), b(img, img.flip(-1))
+    assert torch.allclose(rb["desc_conf1"], ra["desc_conf1"] + 1, atol=1e-5)
+    assert torch.equal(ra["desc1"], rb["desc1"])

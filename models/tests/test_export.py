@@ -102,3 +102,56 @@ def test_cli_checkpoint_mismatch_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match=r"enc_embed_dim=64 but config 'small' has 256"):
         export_main(["--config", "small", "--checkpoint", str(tmp_path / "t.pth"), "--out", str(tmp_path / "b")])
     assert not (tmp_path / "b").exists()
+
+
+def test_small_bundle_parity_at_16_9(tmp_path):
+    """A non-4:3 input (256x144, the small model's 16:9 size): export and onnxruntime parity."""
+    cfg = get_config("small", width=256, height=144)
+    torch.manual_seed(3)
+    net = _boost_dpt(build_model(cfg).eval(), 300)
+    out = tmp_path / "small169"
+    export_bundle(net, out)
+    meta = _check_bundle(out, cfg)
+    assert meta["grid"] == {"rows": 9, "cols": 16, "tokens": 144}
+    res = bundle_parity(net, out)
+    _check_parity(res, 1e-4)
+
+
+def test_cli_honours_the_checkpoint_arguments(tmp_path):
+    """An official-format checkpoint without desc_conf_mode (so 1 + exp) and with RoPE10, exported
+    at a 16:9 --size: the bundle computes what the constructor string says."""
+    import argparse
+
+    import numpy as np
+
+    from pointst3r_net.checkpoint import model_args_string, official_state_dict
+    from pointst3r_net.parity import ort_session
+
+    cfg = get_config("tiny", width=64, height=32, rope_freq=10.0, desc_conf_mode=("exp", 1.0, float("inf")))
+    torch.manual_seed(4)
+    net = build_model(cfg).eval()
+    s = model_args_string(cfg)
+    assert "pos_embed='RoPE10'" in s and "desc_conf_mode=('exp', 1, inf)" in s
+    s = s.replace(", desc_conf_mode=('exp', 1, inf)", "")
+    torch.save({"model": official_state_dict(net), "args": argparse.Namespace(model=s)}, tmp_path / "m.pth")
+    out = tmp_path / "b"
+    export_main(["--config", "tiny", "--size", "64x32", "--checkpoint", str(tmp_path / "m.pth"), "--out", str(out)])
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["config"]["desc_conf_mode"] == {"kind": "exp", "vmin": 1.0, "vmax": None}
+    assert meta["config"]["rope_freq"] == 10.0 and meta["postprocess"]["desc_conf"] == "1+exp(x) (applied)"
+    assert (meta["input"]["width"], meta["input"]["height"]) == (64, 32)
+    res = bundle_parity(net, out)
+    _check_parity(res, 1e-4)
+    img = np.random.default_rng(0).uniform(-1, 1, (1, 3, 32, 64)).astype(np.float32)
+    enc = ort_session(out / "encoder.onnx")
+    t = enc.run(None, {enc.get_inputs()[0].name: img})[0]
+    dec = ort_session(out / "decoder.onnx")
+    outs = dict(zip([o.name for o in dec.get_outputs()], dec.run(None, {i.name: t for i in dec.get_inputs()})))
+    assert outs["desc_conf1"].min() > 1.0
+
+
+@pytest.mark.parametrize("bad,named", [("--size 64x30", "not a multiple of patch 16"), ("--size 64", "WIDTHxHEIGHT")])
+def test_cli_refuses_bad_sizes(tmp_path, bad, named):
+    with pytest.raises(SystemExit, match=named):
+        export_main(["--config", "tiny", *bad.split(), "--out", str(tmp_path / "b")])
+    assert not (tmp_path / "b").exists()

@@ -93,3 +93,37 @@ def test_golden_bundle_matches_pair_with_onnxruntime():
     outs = dec.run(None, {"tokens1": z["tokens1"], "tokens2": z["tokens2"]})
     for o, v in zip(meta["graphs"]["decoder"]["outputs"], outs):
         np.testing.assert_allclose(v, z[o["name"]], atol=1e-4, rtol=1e-4, err_msg=o["name"])
+
+
+def test_bilinear_equals_the_scripts_pips2_sampling():
+    """The paper's scripts sample the query descriptor with (a copy of) pips2's
+    bilinear_sample2d: floor corners, indices clipped to the map, weights from the unclipped
+    corners. Written out here from that definition; equal to ours everywhere, the last row /
+    column and points outside the map included."""
+    import numpy as np
+
+    from pointst3r_net.tracker import sample_bilinear
+
+    rng = np.random.default_rng(0)
+    H, W, C = 7, 9, 5
+    fmap = rng.normal(size=(H, W, C)).astype(np.float32)
+    pts = np.concatenate([
+        rng.uniform(-2, [W + 1, H + 1], size=(200, 2)),
+        [[W - 1, H - 1], [W - 1, 0.3], [0.2, H - 1], [0, 0], [W - 1.5, H - 1.25], [-0.4, 3.5], [W - 0.6, 2.0]],
+    ]).astype(np.float32)
+
+    def pips2(x, y):
+        x0, y0 = np.floor(x), np.floor(y)
+        x1, y1 = x0 + 1, y0 + 1
+        cx0, cx1 = int(np.clip(x0, 0, W - 1)), int(np.clip(x1, 0, W - 1))
+        cy0, cy1 = int(np.clip(y0, 0, H - 1)), int(np.clip(y1, 0, H - 1))
+        return ((x1 - x) * (y1 - y) * fmap[cy0, cx0] + (x - x0) * (y1 - y) * fmap[cy0, cx1]
+                + (x1 - x) * (y - y0) * fmap[cy1, cx0] + (x - x0) * (y - y0) * fmap[cy1, cx1])
+
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] <= W - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= H - 1)
+    want = np.stack([pips2(x, y) for x, y in pts])
+    got = sample_bilinear(fmap, pts)
+    assert np.abs(got[inside] - want[inside]).max() < 1e-5
+    # Outside the map pips2 extrapolates from the clipped (equal) corners: the clamped value
+    # along the clipped axis, the same as clamping first.
+    assert np.abs(got - want).max() < 1e-5
