@@ -240,6 +240,12 @@ struct DatasetArgs {
     format: Format,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum Protocol {
+    Tapnet,
+    Pointst3r,
+}
+
 #[derive(Args)]
 struct EvalArgs {
     #[command(flatten)]
@@ -247,6 +253,11 @@ struct EvalArgs {
     /// How queries are sampled from the ground truth (tapnet's modes).
     #[arg(long, value_enum, default_value = "first")]
     query_mode: QueryMode,
+    /// Evaluation protocol: `tapnet` (tapnet's conventions and metrics: AJ, delta_avg, OA) or
+    /// `pointst3r` (the paper's scripts: (W-1) scaling, no half-pixel shift, d_avg and
+    /// vis_acc; with a model only, queries at each track's first visible frame).
+    #[arg(long, value_enum, default_value = "tapnet")]
+    protocol: Protocol,
     /// A built-in tracker: `static` predicts the query position, visible, in every frame.
     #[arg(long, value_parser = ["static"], conflicts_with_all = ["predictions", "model"])]
     tracker: Option<String>,
@@ -497,34 +508,11 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     let ds = data::open(ds_path, a.dataset.format)
         .with_context(|| format!("opening dataset {}", ds_path.display()))?;
     let mp = indicatif::MultiProgress::new();
+    if a.protocol == Protocol::Pointst3r {
+        return eval_pointst3r(&a, ds.as_ref(), &mp);
+    }
     let mut tracker: Box<dyn Tracker> = match (&a.tracker, &a.predictions) {
-        (None, None) => {
-            let dir = match &a.model {
-                Some(d) => d.clone(),
-                None => default_model(a.precision.as_deref())?,
-            };
-            let bundle = Bundle::open(&dir)
-                .with_context(|| format!("opening model bundle {}", dir.display()))?;
-            warn_if_slow(&bundle);
-            let mut opts = TrackerOptions {
-                refine: a.refine,
-                ..TrackerOptions::default()
-            };
-            if let Some(n) = a.threads {
-                opts.threads = n.max(1);
-            }
-            let mut t = ModelTracker::load(&bundle, opts)
-                .with_context(|| format!("loading model bundle {}", dir.display()))?;
-            let pairs = mp.add(ProgressBar::new_spinner());
-            pairs.set_style(
-                ProgressStyle::with_template("{spinner} {pos} frame pairs decoded ({per_sec})")
-                    .expect("valid template"),
-            );
-            let p = pairs.clone();
-            t.on_pair(move || p.inc(1));
-            eprintln!("tracking with {}", dir.display());
-            Box::new(t)
-        }
+        (None, None) => Box::new(eval_model_tracker(&a, &mp)?),
         (_, Some(p)) => Box::new(
             PredictionsFile::open(p)
                 .with_context(|| format!("opening predictions {}", p.display()))?,
@@ -552,6 +540,74 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     if let Some(w) = writer {
         w.finish()?;
     }
+    print!("{}", report.table());
+    if let Some(j) = &a.json {
+        std::fs::write(j, report.to_json()).with_context(|| format!("writing {}", j.display()))?;
+    }
+    Ok(())
+}
+
+/// The model tracker `eval` runs (with a spinner counting decoded pairs).
+fn eval_model_tracker(a: &EvalArgs, mp: &indicatif::MultiProgress) -> Result<ModelTracker> {
+    let dir = match &a.model {
+        Some(d) => d.clone(),
+        None => default_model(a.precision.as_deref())?,
+    };
+    let bundle =
+        Bundle::open(&dir).with_context(|| format!("opening model bundle {}", dir.display()))?;
+    warn_if_slow(&bundle);
+    let mut opts = TrackerOptions {
+        refine: a.refine,
+        ..TrackerOptions::default()
+    };
+    if let Some(n) = a.threads {
+        opts.threads = n.max(1);
+    }
+    let mut t = ModelTracker::load(&bundle, opts)
+        .with_context(|| format!("loading model bundle {}", dir.display()))?;
+    let pairs = mp.add(ProgressBar::new_spinner());
+    pairs.set_style(
+        ProgressStyle::with_template("{spinner} {pos} frame pairs decoded ({per_sec})")
+            .expect("valid template"),
+    );
+    let p = pairs.clone();
+    t.on_pair(move || p.inc(1));
+    eprintln!("tracking with {}", dir.display());
+    Ok(t)
+}
+
+/// `eval --protocol pointst3r`: the paper's scripts (pointst3r::eval::pointst3r).
+fn eval_pointst3r(
+    a: &EvalArgs,
+    ds: &dyn data::Dataset,
+    mp: &indicatif::MultiProgress,
+) -> Result<()> {
+    if a.tracker.is_some() || a.predictions.is_some() {
+        bail!(
+            "--protocol pointst3r tracks with a model (its coordinates are the network's pixels): \
+             drop --tracker / --predictions, or use --protocol tapnet"
+        );
+    }
+    if a.query_mode != QueryMode::First {
+        bail!(
+            "--protocol pointst3r queries each track at its first visible frame: drop --query-mode"
+        );
+    }
+    if a.write_predictions.is_some() {
+        bail!(
+            "--write-predictions holds tapnet-protocol queries; with --protocol pointst3r use --json"
+        );
+    }
+    if a.refine {
+        bail!("--protocol pointst3r takes the argmax pixel, as the paper: drop --refine");
+    }
+    let mut tracker = eval_model_tracker(a, mp)?;
+    let pb = mp.add(bar(ds.len() as u64, "eval"));
+    let report = eval::pointst3r::evaluate(ds, &mut tracker, &mut |name| {
+        pb.set_message(name.to_string());
+        pb.inc(1);
+    })?;
+    pb.finish_and_clear();
     print!("{}", report.table());
     if let Some(j) = &a.json {
         std::fs::write(j, report.to_json()).with_context(|| format!("writing {}", j.display()))?;
@@ -745,6 +801,16 @@ fn cmd_track(a: TrackArgs) -> Result<()> {
     let bundle =
         Bundle::open(&dir).with_context(|| format!("opening model bundle {}", dir.display()))?;
     warn_if_slow(&bundle);
+    let (iw, ih) = bundle.input_size();
+    eprintln!(
+        "model {} takes {iw}x{ih} frames; the video's {}x{} are resized to it",
+        bundle.manifest().name,
+        size.0,
+        size.1
+    );
+    if let Some(w) = bundle.aspect_warning(size) {
+        eprintln!("pointst3r: warning: {w}");
+    }
     let net = Network::load_with(&bundle, opts.load_options())
         .with_context(|| format!("loading model bundle {}", dir.display()))?;
     let loaded = start.elapsed();

@@ -118,3 +118,28 @@ fn the_bundled_clip_decodes_as_in_the_pytorch_golden() {
         assert_eq!(n, 0, "frame {k}: {n} values differ from Pillow's (max {m})");
     }
 }
+
+/// Why the JPEG decoder matters: the `image` crate's own decoder (zune-jpeg), which frames went
+/// through before, is not libjpeg-turbo and differs from Pillow on these files (this also shows
+/// the byte comparison above can fail).
+#[test]
+fn the_image_crates_decoder_differs_from_pillow() {
+    let dir = root().join("tests/fixtures/jpeg");
+    let (mut diff, mut total, mut worst) = (0, 0, 0);
+    for name in ["clip_420", "clip_422", "clip_444", "clip_progressive"] {
+        let p = dir.join(format!("{name}.jpg"));
+        let theirs = image::open(&p).unwrap().to_rgb8();
+        let want = image::open(dir.join(format!("{name}.png")))
+            .unwrap()
+            .to_rgb8();
+        let (n, m) = differing(theirs.as_raw(), want.as_raw());
+        diff += n;
+        total += want.as_raw().len();
+        worst = worst.max(m);
+    }
+    eprintln!(
+        "image crate vs Pillow: {diff} of {total} values differ ({:.1} %), max {worst}",
+        100.0 * diff as f64 / total as f64
+    );
+    assert!(diff > 0);
+}

@@ -238,3 +238,93 @@ fn tracker_rejects_bad_queries_and_frames() {
     .to_string();
     assert!(e.contains("pointmap"), "{e}");
 }
+
+/// The paper scripts' pixel convention: on frames twice the network's size, a query at
+/// network point p is `2 p` (raster: `2 (p + 0.5)`), and a matched network pixel j comes back
+/// as `2 j` (raster: `2 (j + 0.5)`): both conventions land on the same network pixels.
+#[test]
+fn pixel_conventions_map_to_the_same_network_pixels() {
+    use pointst3r::runtime::PixelConvention;
+    let bundle = Bundle::open(golden().join("tiny")).unwrap();
+    let (images, q, _) = golden_video();
+    let (w, h) = images[0].dimensions();
+    let big: Vec<_> = images
+        .iter()
+        .map(|im| image::imageops::resize(im, 2 * w, 2 * h, image::imageops::FilterType::Nearest))
+        .collect();
+    let run = |convention, shift: f32| {
+        let opts = TrackerOptions {
+            convention,
+            ..TrackerOptions::default()
+        };
+        let tracker = ModelTracker::load(&bundle, opts).unwrap();
+        let qs: Vec<Query> = q
+            .iter()
+            .map(|p| Query {
+                t: p.t,
+                x: 2.0 * (p.x - 0.5 + shift),
+                y: 2.0 * (p.y - 0.5 + shift),
+            })
+            .collect();
+        tracker.track(&big, &qs).unwrap()
+    };
+    let raster = run(PixelConvention::Raster, 0.5);
+    let paper = run(PixelConvention::PointSt3R, 0.0);
+    let mut checked = 0;
+    for (i, qi) in q.iter().enumerate() {
+        for t in (0..images.len()).filter(|&t| t != qi.t) {
+            let (a, b) = (raster.get(i, t), paper.get(i, t));
+            assert_eq!(b.x.fract(), 0.0, "paper x {} is not 2 j", b.x);
+            assert_eq!(b.x % 2.0, 0.0);
+            assert_eq!(
+                ((a.x / 2.0) - 0.5, (a.y / 2.0) - 0.5),
+                (b.x / 2.0, b.y / 2.0)
+            );
+            assert_eq!(a.visible, b.visible);
+            checked += 1;
+        }
+    }
+    assert!(checked > 10);
+}
+
+/// `eval --protocol pointst3r` end to end on a TAP-Vid DAVIS pickle (the reader fixture) with
+/// the tiny bundle: every video scored, visibility metrics present (the bundle has the head),
+/// the tracker's own convention left as it was.
+#[test]
+fn paper_protocol_runs_on_a_davis_pickle() {
+    use pointst3r::runtime::PixelConvention;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let ds = pointst3r::data::open(
+        &root.join("tests/fixtures/np2/tapvid/davis_p4.pkl"),
+        pointst3r::data::Format::Auto,
+    )
+    .unwrap();
+    let bundle = Bundle::open(golden().join("tiny")).unwrap();
+    let mut tracker = ModelTracker::load(&bundle, TrackerOptions::default()).unwrap();
+    let mut seen = Vec::new();
+    let report = pointst3r::eval::pointst3r::evaluate(ds.as_ref(), &mut tracker, &mut |n| {
+        seen.push(n.to_string())
+    })
+    .unwrap();
+    assert_eq!(tracker.options().convention, PixelConvention::Raster);
+    assert_eq!(report.videos.len(), ds.len());
+    assert_eq!(seen.len(), ds.len());
+    for v in &report.videos {
+        let m = &v.metrics;
+        assert!(
+            (0.0..=100.0).contains(&m.d_avg),
+            "{}: d_avg {}",
+            v.name,
+            m.d_avg
+        );
+        assert!(m.pts_within.windows(2).all(|p| p[0] <= p[1]));
+        let acc = m.vis_acc.unwrap();
+        assert!(
+            (0.0..100.0).contains(&acc),
+            "query frames always count as wrong: {acc}"
+        );
+    }
+    let json: serde_json::Value = serde_json::from_str(&report.to_json()).unwrap();
+    assert_eq!(json["protocol"], "pointst3r");
+    assert!(report.table().contains("mean"));
+}

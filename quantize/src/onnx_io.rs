@@ -103,6 +103,66 @@ fn inline_tensor(
     Ok(())
 }
 
+/// One external-data reference of an ONNX file (an initialiser or a tensor attribute).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ExternalRef {
+    /// The tensor's name.
+    pub tensor: String,
+    /// Its `location`, as written (relative to the ONNX file's folder).
+    pub location: String,
+    /// Its `offset` (0 when absent).
+    pub offset: u64,
+    /// Its `length` (`None`: to the end of the file).
+    pub length: Option<u64>,
+}
+
+/// Every external-data reference of the ONNX file `path`, without reading any weights (for
+/// checking that a bundle's graphs only read files of the bundle). Malformed references (no
+/// `location`, non-numeric `offset` / `length`) are errors naming the tensor.
+pub fn external_refs(path: &Path) -> Result<Vec<ExternalRef>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let model = ModelProto::decode(bytes.as_slice())
+        .map_err(|e| Error::format(path, format!("not an ONNX model: {e}")))?;
+    let graph = model
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::format(path, "the model has no graph"))?;
+    let tensors = graph.initializer.iter().chain(
+        graph
+            .node
+            .iter()
+            .flat_map(|n| n.attribute.iter().filter_map(|a| a.t.as_ref())),
+    );
+    let mut out = Vec::new();
+    for t in tensors.filter(|t| t.data_location == Some(1)) {
+        let field = format!("initializer `{}` external_data", t.name);
+        let get = |k: &str| {
+            t.external_data
+                .iter()
+                .find(|e| e.key == k)
+                .map(|e| &e.value)
+        };
+        let num = |k: &str| -> Result<Option<u64>> {
+            get(k)
+                .map(|v| {
+                    v.parse::<u64>().map_err(|_| {
+                        Error::field(path, &field, format!("`{k}` = `{v}` is not a number"))
+                    })
+                })
+                .transpose()
+        };
+        out.push(ExternalRef {
+            tensor: t.name.clone(),
+            location: get("location")
+                .ok_or_else(|| Error::field(path, &field, "no `location`"))?
+                .clone(),
+            offset: num("offset")?.unwrap_or(0),
+            length: num("length")?,
+        });
+    }
+    Ok(out)
+}
+
 /// Writes `model` as `dir/<stem>.onnx`, initialisers of 1 KiB or more in
 /// `dir/<stem>.onnx.data`. Returns the file names written. Refuses to overwrite.
 pub fn save(model: &ModelProto, dir: &Path, stem: &str) -> Result<Vec<String>> {

@@ -18,6 +18,8 @@
 //!   ((0, 0) is the top-left corner of the top-left pixel).
 //! * `<name>/occluded` bool `[n, T]`: predicted occlusion.
 
+pub mod pointst3r;
+
 use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array3, ArrayView2, Axis};

@@ -78,6 +78,36 @@ pub struct Bundle {
     manifest: Manifest,
 }
 
+/// The largest model.json read (real ones are a few KB).
+pub const MAX_MANIFEST_BYTES: u64 = 1 << 20;
+
+/// How far (as a ratio) a video's aspect ratio may be from a bundle's before `track` warns.
+pub const ASPECT_TOLERANCE: f64 = 1.15;
+
+/// See [`Bundle::aspect_warning`].
+pub fn aspect_warning((fw, fh): (u32, u32), (w, h): (u32, u32)) -> Option<String> {
+    if fw == 0 || fh == 0 || w == 0 || h == 0 {
+        return None;
+    }
+    let frame = f64::from(fw) / f64::from(fh);
+    let input = f64::from(w) / f64::from(h);
+    let r = frame.max(input) / frame.min(input);
+    (r > ASPECT_TOLERANCE).then(|| {
+        let (axis, by) = if frame > input {
+            ("horizontally", 1.0 - input / frame)
+        } else {
+            ("vertically", 1.0 - frame / input)
+        };
+        format!(
+            "the frames are {fw}x{fh} (aspect {frame:.2}) but the model takes {w}x{h} ({input:.2}): \
+             frames are resized without keeping the aspect ratio, squeezing the scene {axis} by \
+             {:.0} %; a bundle exported for this aspect fits better (e.g. \
+             `python -m pointst3r_net export --size 512x288` for 16:9 with the official 512 checkpoints)",
+            by * 100.0
+        )
+    })
+}
+
 /// The graphs every bundle has, and what the runtime needs of their interfaces.
 pub const REQUIRED_GRAPHS: [&str; 2] = ["encoder", "decoder"];
 
@@ -97,6 +127,15 @@ impl Bundle {
             ));
         }
         let mpath = dir.join("model.json");
+        let len = std::fs::metadata(&mpath)
+            .map_err(|e| Error::io(&mpath, e))?
+            .len();
+        if len > MAX_MANIFEST_BYTES {
+            return Err(Error::format(
+                &mpath,
+                format!("{len} bytes: not a model.json (at most {MAX_MANIFEST_BYTES})"),
+            ));
+        }
         let text = std::fs::read_to_string(&mpath).map_err(|e| Error::io(&mpath, e))?;
         let manifest: Manifest = serde_json::from_str(&text).map_err(|e| {
             // serde_json names the missing or mistyped member in its message.
@@ -105,6 +144,7 @@ impl Bundle {
         let b = Bundle { dir, manifest };
         b.validate(&mpath)?;
         b.check_files(verify)?;
+        b.check_graph_references()?;
         Ok(b)
     }
 
@@ -148,9 +188,11 @@ impl Bundle {
             return f("desc_dim", "must be positive".into());
         }
         for g in REQUIRED_GRAPHS {
-            let Some(spec) = m.graphs.get(g) else {
+            if !m.graphs.contains_key(g) {
                 return f("graphs", format!("no `{g}` graph"));
-            };
+            }
+        }
+        for (g, spec) in &m.graphs {
             for file in std::iter::once(&spec.file).chain(spec.data.iter()) {
                 if !m.files.contains_key(file) {
                     return f(
@@ -192,16 +234,38 @@ impl Bundle {
     }
 
     fn check_files(&self, verify: bool) -> Result<()> {
+        let dir = std::fs::canonicalize(&self.dir).map_err(|e| Error::io(&self.dir, e))?;
         for (name, spec) in &self.manifest.files {
-            if name.contains("..") || Path::new(name).is_absolute() {
+            let mut parts = Path::new(name).components();
+            let plain = matches!(
+                (parts.next(), parts.next()),
+                (Some(std::path::Component::Normal(_)), None)
+            ) && !name.contains('\\');
+            if !plain {
                 return Err(Error::field(
                     self.manifest_path(),
                     "files",
-                    format!("`{name}` is not a plain file name"),
+                    format!("`{name}` is not a plain file name inside the bundle folder"),
                 ));
             }
             let path = self.dir.join(name);
+            // A listed file may be a link (a shared weights cache), but not to outside the
+            // bundle's folder: a bundle is data from outside and must not read other files.
+            let real = std::fs::canonicalize(&path).map_err(|e| Error::io(&path, e))?;
+            if !real.starts_with(&dir) {
+                return Err(Error::format(
+                    &path,
+                    format!(
+                        "links to {}, outside the bundle folder {}",
+                        real.display(),
+                        dir.display()
+                    ),
+                ));
+            }
             let meta = std::fs::metadata(&path).map_err(|e| Error::io(&path, e))?;
+            if !meta.is_file() {
+                return Err(Error::format(&path, "not a regular file"));
+            }
             if meta.len() != spec.bytes {
                 return Err(Error::format(
                     &path,
@@ -228,6 +292,50 @@ impl Bundle {
         Ok(())
     }
 
+    /// Every graph's external data must be a listed (so size-checked, checksummed) file of
+    /// the bundle, and every tensor's bytes inside it: tract would otherwise follow a
+    /// `location` anywhere (`../`, absolute paths).
+    fn check_graph_references(&self) -> Result<()> {
+        for (g, spec) in &self.manifest.graphs {
+            let path = self.dir.join(&spec.file);
+            let refs = pointst3r_quantize::onnx_io::external_refs(&path)?;
+            for r in refs {
+                let field = format!("initializer `{}` external_data", r.tensor);
+                let Some(file) = self.manifest.files.get(&r.location) else {
+                    return Err(Error::field(
+                        &path,
+                        field,
+                        format!(
+                            "location `{}` is not one of the bundle's files listed in model.json \
+                             (graph `{g}`)",
+                            r.location
+                        ),
+                    ));
+                };
+                let end = r.length.and_then(|l| r.offset.checked_add(l));
+                if r.offset > file.bytes
+                    || end.is_some_and(|e| e > file.bytes)
+                    || (r.length.is_some() && end.is_none())
+                {
+                    return Err(Error::field(
+                        &path,
+                        field,
+                        format!(
+                            "bytes {}..{} of `{}`, which has {}",
+                            r.offset,
+                            r.length
+                                .map_or("end".to_string(), |l| (r.offset as u128 + l as u128)
+                                    .to_string()),
+                            r.location,
+                            file.bytes
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The bundle's folder.
     pub fn dir(&self) -> &Path {
         &self.dir
@@ -236,6 +344,18 @@ impl Bundle {
     /// Path of `model.json`.
     pub fn manifest_path(&self) -> PathBuf {
         self.dir.join("model.json")
+    }
+
+    /// The input size the network was exported for (width, height).
+    pub fn input_size(&self) -> (u32, u32) {
+        (self.manifest.input.width, self.manifest.input.height)
+    }
+
+    /// A warning when frames of `frame` size (width, height) have an aspect ratio far (more
+    /// than [`ASPECT_TOLERANCE`]) from the bundle's input: frames are resized to the input
+    /// size without keeping the aspect ratio, so the network sees a squeezed scene.
+    pub fn aspect_warning(&self, frame: (u32, u32)) -> Option<String> {
+        aspect_warning(frame, self.input_size())
     }
 
     /// The parsed `model.json`.
@@ -281,6 +401,22 @@ pub fn sha256_file(path: &Path) -> Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn aspect_warning_by_hand() {
+        // 4:3 frames on a 4:3 bundle, and small differences: no warning.
+        assert_eq!(aspect_warning((640, 480), (256, 192)), None);
+        assert_eq!(aspect_warning((720, 480), (512, 384)), None); // 1.5 / 1.33 = 1.125
+        assert_eq!(aspect_warning((854, 480), (512, 288)), None);
+        // 16:9 on 4:3: squeezed horizontally by 1 - (4/3) / (16/9) = 25 %.
+        let w = aspect_warning((1920, 1080), (256, 192)).unwrap();
+        assert!(w.contains("1920x1080") && w.contains("256x192"), "{w}");
+        assert!(w.contains("horizontally by 25 %"), "{w}");
+        // Portrait 9:16 on 4:3: vertically, 1 - (9/16) / (4/3) = 58 %.
+        let w = aspect_warning((1080, 1920), (512, 384)).unwrap();
+        assert!(w.contains("vertically by 58 %"), "{w}");
+        assert_eq!(aspect_warning((0, 10), (256, 192)), None);
+    }
 
     fn tiny() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("models/golden/tiny")
@@ -354,5 +490,89 @@ mod tests {
             .to_string()
             .contains("decoder.onnx.data"));
         assert!(Bundle::open(d.join("nope")).is_err());
+    }
+
+    /// Rewrites the checksum and size of `name` in `d`'s model.json after an edit.
+    fn relist(d: &Path, name: &str) {
+        let mpath = d.join("model.json");
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
+        let p = d.join(name);
+        m["files"][name]["sha256"] = sha256_file(&p).unwrap().into();
+        m["files"][name]["bytes"] = std::fs::metadata(&p).unwrap().len().into();
+        std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn nothing_outside_the_bundle_folder_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = &dir.path().join("b");
+        std::fs::create_dir(d).unwrap();
+        copy_bundle(d);
+        // An ONNX graph whose external data points out of the folder (same-length name, so
+        // the protobuf stays valid), with model.json updated to match the edited graph.
+        let enc = d.join("encoder.onnx");
+        let orig = std::fs::read(&enc).unwrap();
+        let (from, to) = (b"encoder.onnx.data", b"../encoder.onnx.d");
+        let mut evil = orig.clone();
+        let mut hits = 0;
+        let mut i = 0;
+        while let Some(k) = evil[i..].windows(from.len()).position(|w| w == from) {
+            evil[i + k..i + k + from.len()].copy_from_slice(to);
+            i += k + from.len();
+            hits += 1;
+        }
+        assert!(hits > 0);
+        std::fs::write(&enc, &evil).unwrap();
+        relist(d, "encoder.onnx");
+        std::fs::copy(
+            d.join("encoder.onnx.data"),
+            dir.path().join("encoder.onnx.d"),
+        )
+        .unwrap();
+        let e = Bundle::open(d).unwrap_err().to_string();
+        assert!(
+            e.contains("encoder.onnx") && e.contains("location `../encoder.onnx.d`"),
+            "{e}"
+        );
+        std::fs::write(&enc, &orig).unwrap();
+        relist(d, "encoder.onnx");
+        Bundle::open(d).unwrap();
+        // A listed file that is a link to outside the folder.
+        #[cfg(unix)]
+        {
+            let data = d.join("decoder.onnx.data");
+            let outside = dir.path().join("decoder.onnx.data");
+            std::fs::rename(&data, &outside).unwrap();
+            std::os::unix::fs::symlink(&outside, &data).unwrap();
+            let e = Bundle::open(d).unwrap_err().to_string();
+            assert!(e.contains("outside the bundle folder"), "{e}");
+            // A link inside the folder is fine.
+            std::fs::remove_file(&data).unwrap();
+            std::fs::rename(&outside, d.join("weights.bin")).unwrap();
+            std::os::unix::fs::symlink("weights.bin", &data).unwrap();
+            Bundle::open(d).unwrap();
+        }
+        // File names that are paths.
+        let mpath = d.join("model.json");
+        let text = std::fs::read_to_string(&mpath).unwrap();
+        for bad in [
+            "../decoder.onnx",
+            "/etc/decoder.onnx",
+            "sub/decoder.onnx",
+            "./decoder.onnx",
+        ] {
+            std::fs::write(
+                &mpath,
+                text.replace("\"decoder.onnx\"", &format!("\"{bad}\"")),
+            )
+            .unwrap();
+            let e = Bundle::open(d).unwrap_err().to_string();
+            assert!(e.contains("model.json") && e.contains(bad), "{bad}: {e}");
+        }
+        // A model.json far too big to be one.
+        std::fs::write(&mpath, vec![b' '; (MAX_MANIFEST_BYTES + 1) as usize]).unwrap();
+        let e = Bundle::open(d).unwrap_err().to_string();
+        assert!(e.contains("not a model.json"), "{e}");
     }
 }

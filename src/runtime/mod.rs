@@ -14,4 +14,6 @@ pub mod tracker;
 
 pub use bundle::Bundle;
 pub use net::{LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens};
-pub use tracker::{ModelTracker, PointTracker, Query, TrackPoint, TrackerOptions, Tracks};
+pub use tracker::{
+    ModelTracker, PixelConvention, PointTracker, Query, TrackPoint, TrackerOptions, Tracks,
+};

@@ -18,7 +18,9 @@
 //!
 //! Coordinates: queries and tracks are raster-convention pixels of the original frames; the
 //! network works in its input size with pixel centres at integers, so a point maps to the
-//! network as `x * W_in / W - 0.5` and a matched pixel `j` maps back to `(j + 0.5) * W / W_in`.
+//! network as `x * W_in / W - 0.5` and a matched pixel `j` maps back to `(j + 0.5) * W / W_in`
+//! (tapnet's convention; [`PixelConvention::PointSt3R`] has the paper scripts' `x * W_in / W`
+//! and `j * W / W_in` instead).
 //!
 //! ```no_run
 //! use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
@@ -97,6 +99,23 @@ pub struct TrackerOptions {
     pub threads: usize,
     /// Frames to reserve room for (streaming: avoids growing the track buffer).
     pub frames_hint: usize,
+    /// How query and track coordinates map to the network's pixels.
+    pub convention: PixelConvention,
+}
+
+/// How a point of the original frame maps to the network's input (`W x H` to `W_in x H_in`)
+/// and a matched network pixel `j` back.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum PixelConvention {
+    /// tapnet's raster convention: (0, 0) is the top-left corner of the top-left pixel and the
+    /// resize keeps pixel areas, so `x_in = x * W_in / W - 0.5` (network pixel centres at
+    /// integers) and `x = (j + 0.5) * W / W_in`.
+    #[default]
+    Raster,
+    /// PointSt3R's evaluation scripts: coordinates have pixel centres at integers in both
+    /// sizes and are scaled without a half-pixel shift: `x_in = x * W_in / W`,
+    /// `x = j * W / W_in`.
+    PointSt3R,
 }
 
 impl Default for TrackerOptions {
@@ -106,6 +125,7 @@ impl Default for TrackerOptions {
             refine: false,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             frames_hint: 0,
+            convention: PixelConvention::Raster,
         }
     }
 }
@@ -141,6 +161,8 @@ struct PairMatcher {
     height: usize,
     planar: bool,
     refine: bool,
+    /// Added to a matched network pixel before scaling back (0.5 for [`PixelConvention::Raster`]).
+    shift: f64,
     /// Original pixels per network pixel.
     scale: (f64, f64),
 }
@@ -289,8 +311,8 @@ impl PairMatcher {
                     .copy_from_slice(&pm.pts3d1()[px * 3..px * 3 + 3]);
             }
             row[i] = TrackPoint {
-                x: ((f64::from(fx) + 0.5) * sx) as f32,
-                y: ((f64::from(fy) + 0.5) * sy) as f32,
+                x: ((f64::from(fx) + self.shift) * sx) as f32,
+                y: ((f64::from(fy) + self.shift) * sy) as f32,
                 visible: vis.is_none() || visible,
                 score: best.score,
                 xyz,
@@ -338,6 +360,10 @@ impl PointTracker {
         let (w, h) = net.input_size();
         let (wi, hi) = (w as usize, h as usize);
         let (sx, sy) = (f64::from(w) / f64::from(fw), f64::from(h) / f64::from(fh));
+        let shift = match opts.convention {
+            PixelConvention::Raster => 0.5,
+            PixelConvention::PointSt3R => 0.0,
+        };
         let mut groups: Vec<Group> = Vec::new();
         for (i, q) in queries.iter().enumerate() {
             if !(q.x.is_finite() && q.y.is_finite()) {
@@ -352,8 +378,8 @@ impl PointTracker {
                     q.t, q.x, q.y
                 )));
             }
-            let x = (f64::from(q.x) * sx - 0.5) as f32;
-            let y = (f64::from(q.y) * sy - 0.5) as f32;
+            let x = (f64::from(q.x) * sx - shift) as f32;
+            let y = (f64::from(q.y) * sy - shift) as f32;
             let px = x.clamp(0.0, (wi - 1) as f32).floor() as usize;
             let py = y.clamp(0.0, (hi - 1) as f32).floor() as usize;
             let g = match groups.iter().position(|g| g.frame == q.t) {
@@ -387,6 +413,7 @@ impl PointTracker {
             height: hi,
             planar: net.planar(),
             refine: opts.refine,
+            shift,
             scale: (1.0 / sx, 1.0 / sy),
         };
         let sessions = (0..opts.threads.max(1))
@@ -721,6 +748,17 @@ impl ModelTracker {
     /// The network.
     pub fn network(&self) -> &Network {
         &self.net
+    }
+
+    /// The options every video is tracked with.
+    pub fn options(&self) -> &TrackerOptions {
+        &self.opts
+    }
+
+    /// Changes the options every later video is tracked with (the network stays as loaded:
+    /// `three_d` needs the pointmap graph loaded).
+    pub fn options_mut(&mut self) -> &mut TrackerOptions {
+        &mut self.opts
     }
 
     /// Number of decoder runs tracking `queries` on a `frames`-frame video takes.
