@@ -542,7 +542,8 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     }
     print!("{}", report.table());
     if let Some(j) = &a.json {
-        std::fs::write(j, report.to_json()).with_context(|| format!("writing {}", j.display()))?;
+        track_io::write_atomic(j, report.to_json().as_bytes())
+            .with_context(|| format!("writing {}", j.display()))?;
     }
     Ok(())
 }
@@ -610,7 +611,8 @@ fn eval_pointst3r(
     pb.finish_and_clear();
     print!("{}", report.table());
     if let Some(j) = &a.json {
-        std::fs::write(j, report.to_json()).with_context(|| format!("writing {}", j.display()))?;
+        track_io::write_atomic(j, report.to_json().as_bytes())
+            .with_context(|| format!("writing {}", j.display()))?;
     }
     Ok(())
 }
@@ -683,7 +685,7 @@ fn draw_video(
         Some("gif") => viz::write_gif(out, &drawn, fps)?,
         Some("png") => {
             let img = viz::strip(&drawn, strip_frames, 3).context("the video has no frames")?;
-            img.save(out)
+            track_io::save_png_atomic(&img, out)
                 .with_context(|| format!("writing {}", out.display()))?;
         }
         _ => bail!("{}: the output must end in .gif or .png", out.display()),
@@ -864,12 +866,12 @@ fn cmd_track(a: TrackArgs) -> Result<()> {
             std::fs::create_dir_all(v).with_context(|| format!("creating {}", v.display()))?;
             for (t, img) in images.iter().enumerate() {
                 let p = v.join(format!("{t:05}.png"));
-                img.save(&p)
+                track_io::save_png_atomic(img, &p)
                     .with_context(|| format!("writing {}", p.display()))?;
             }
         } else if viz_ext.as_deref() == Some("png") {
             let img = viz::strip(&images, 6, 3).context("no frames to draw")?;
-            img.save(v)
+            track_io::save_png_atomic(&img, v)
                 .with_context(|| format!("writing {}", v.display()))?;
         } else {
             viz::write_gif(v, &images, a.fps)?;
@@ -1193,7 +1195,7 @@ fn cmd_report_worker(a: ReportWorkerArgs) -> Result<()> {
         a.latency_frames,
         &mut |m| eprintln!("  {}: {m}", a.model.display()),
     )?;
-    std::fs::write(&a.json, serde_json::to_string_pretty(&row)?)
+    track_io::write_atomic(&a.json, serde_json::to_string_pretty(&row)?.as_bytes())
         .with_context(|| format!("writing {}", a.json.display()))?;
     Ok(())
 }
@@ -1296,11 +1298,11 @@ fn cmd_report(a: ReportArgs) -> Result<()> {
         &format!("delta_avg vs latency on {}", a.dataset.display()),
     );
     let json = serde_json::json!({"dataset": a.dataset, "cpu": cpu, "reference": reference.name, "bundles": rows});
-    std::fs::write(&outputs[0], &md)
+    track_io::write_atomic(&outputs[0], md.as_bytes())
         .with_context(|| format!("writing {}", outputs[0].display()))?;
-    std::fs::write(&outputs[1], serde_json::to_string_pretty(&json)?)
+    track_io::write_atomic(&outputs[1], serde_json::to_string_pretty(&json)?.as_bytes())
         .with_context(|| format!("writing {}", outputs[1].display()))?;
-    std::fs::write(&outputs[2], svg)
+    track_io::write_atomic(&outputs[2], svg.as_bytes())
         .with_context(|| format!("writing {}", outputs[2].display()))?;
     print!("{md}");
     eprintln!(

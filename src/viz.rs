@@ -157,20 +157,27 @@ pub fn render(
     Ok(out)
 }
 
-/// Writes frames as an animated GIF (looping, `fps` frames per second).
+/// Writes frames as an animated GIF (looping, `fps` frames per second), atomically
+/// (`<path>.partial`, then renamed).
 pub fn write_gif(path: &Path, frames: &[RgbImage], fps: u32) -> Result<()> {
     use image::codecs::gif::{GifEncoder, Repeat};
-    let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
-    enc.set_repeat(Repeat::Infinite)
-        .map_err(|e| Error::format(path, e.to_string()))?;
-    let delay = image::Delay::from_numer_denom_ms(1000, fps.max(1));
-    for f in frames {
-        let rgba: RgbaImage = image::DynamicImage::ImageRgb8(f.clone()).to_rgba8();
-        enc.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))
-            .map_err(|e| Error::format(path, e.to_string()))?;
-    }
-    Ok(())
+    use std::io::Write;
+    crate::track_io::write_atomic_with(path, |tmp| {
+        let file = std::fs::File::create(tmp).map_err(|e| Error::io(tmp, e))?;
+        let mut w = std::io::BufWriter::new(file);
+        {
+            let mut enc = GifEncoder::new_with_speed(&mut w, 10);
+            enc.set_repeat(Repeat::Infinite)
+                .map_err(|e| Error::format(path, e.to_string()))?;
+            let delay = image::Delay::from_numer_denom_ms(1000, fps.max(1));
+            for f in frames {
+                let rgba: RgbaImage = image::DynamicImage::ImageRgb8(f.clone()).to_rgba8();
+                enc.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))
+                    .map_err(|e| Error::format(path, e.to_string()))?;
+            }
+        }
+        w.flush().map_err(|e| Error::io(tmp, e))
+    })
 }
 
 /// Tiles up to `count` evenly spaced frames into a grid of `cols` columns.

@@ -64,10 +64,23 @@ pub fn quantize_bundle(src: &Path, out: &Path, opts: &BundleOptions) -> Result<B
             .next()
             .is_none();
         if !empty {
-            return Err(Error::Invalid(format!(
-                "{}: exists and is not empty; the quantizer never overwrites (choose a new --out)",
-                out.display()
-            )));
+            let interrupted = !out.join("model.json").exists()
+                && std::fs::read_dir(out)
+                    .map_err(|e| Error::io(out, e))?
+                    .filter_map(|e| e.ok())
+                    .any(|e| e.file_name().to_string_lossy().ends_with(".onnx"));
+            return Err(Error::Invalid(if interrupted {
+                format!(
+                    "{}: holds ONNX files but no model.json: an interrupted quantize run \
+                     (remove the folder and run again); the quantizer never overwrites",
+                    out.display()
+                )
+            } else {
+                format!(
+                    "{}: exists and is not empty; the quantizer never overwrites (choose a new --out)",
+                    out.display()
+                )
+            }));
         }
     }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
@@ -153,7 +166,6 @@ pub fn quantize_bundle(src: &Path, out: &Path, opts: &BundleOptions) -> Result<B
         manifest["quantization"]["calibration"] = c.clone();
     }
     let text = serde_json::to_string_pretty(&manifest).expect("serialisable") + "\n";
-    write_new(&out.join("model.json"), text.as_bytes())?;
     let bundle = BundleReport {
         out: out.to_path_buf(),
         name,
@@ -165,6 +177,14 @@ pub fn quantize_bundle(src: &Path, out: &Path, opts: &BundleOptions) -> Result<B
         &out.join("README.md"),
         model_card(&bundle, opts, &src_name).as_bytes(),
     )?;
+    // model.json last, complete or not at all: a folder without it is not a bundle (an
+    // interrupted run is recognised as one by the next).
+    let tmp = out.join("model.json.partial");
+    write_new(&tmp, text.as_bytes())?;
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .and_then(|()| std::fs::rename(&tmp, out.join("model.json")))
+        .map_err(|e| Error::io(out.join("model.json"), e))?;
     Ok(bundle)
 }
 

@@ -413,8 +413,26 @@ pub fn generate(
                 out.display()
             )));
         }
-        let mut rd = std::fs::read_dir(out).map_err(|e| Error::io(out, e))?;
-        if rd.next().is_some() {
+        let entries: Vec<std::path::PathBuf> = std::fs::read_dir(out)
+            .map_err(|e| Error::io(out, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .collect();
+        if !entries.is_empty() {
+            let videos = entries
+                .iter()
+                .filter(|p| {
+                    p.is_dir()
+                        && p.file_name()
+                            .is_some_and(|n| n.to_string_lossy().starts_with("synth_"))
+                })
+                .count();
+            if videos > 0 && !out.join("dataset.json").exists() {
+                return Err(Error::Invalid(format!(
+                    "{}: holds {videos} video folders but no dataset.json: an interrupted synth \
+                     run (dataset.json is written last); remove the folder and run again",
+                    out.display()
+                )));
+            }
             return Err(Error::Invalid(format!(
                 "{}: folder exists and is not empty; refusing to write into it (choose a new \
                  or empty folder)",
