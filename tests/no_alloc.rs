@@ -89,10 +89,16 @@ fn matching_a_target_frame_allocates_nothing() {
     let mut tracker = PointTracker::new(net.clone(), (w, h), &queries, opts).unwrap();
     tracker.push_frames(&frames).unwrap(); // warm-up
     let mut session = net.session().unwrap();
+    // The tracker keeps only the query frames' tokens now that both have arrived.
+    assert!(tracker.tokens(0).is_some() && tracker.tokens(2).is_some());
+    assert!(tracker.tokens(1).is_none() && tracker.tokens(3).is_none());
+    assert_eq!(tracker.kept_tokens(), 2);
+    let tokens: Vec<_> = frames
+        .iter()
+        .map(|f| net.encode_in(&mut session, f).unwrap())
+        .collect();
     for (q, t) in [(0, 3), (0, 1), (2, 0), (2, 3)] {
-        let out = net
-            .decode_in(&mut session, tracker.tokens(q), tracker.tokens(t))
-            .unwrap();
+        let out = net.decode_in(&mut session, &tokens[q], &tokens[t]).unwrap();
         let (n, r) = allocations(|| tracker.match_pair(q, t, &out, None));
         r.unwrap();
         assert_eq!(n, 0, "pair ({q}, {t}): matching made {n} heap allocations");
@@ -102,10 +108,7 @@ fn matching_a_target_frame_allocates_nothing() {
     assert!(!again.is_pending());
 
     // tract's share, for the record.
-    let (dec, _) = allocations(|| {
-        net.decode_in(&mut session, tracker.tokens(0), tracker.tokens(1))
-            .unwrap()
-    });
+    let (dec, _) = allocations(|| net.decode_in(&mut session, &tokens[0], &tokens[1]).unwrap());
     let (enc, _) = allocations(|| net.encode_in(&mut session, &frames[0]).unwrap());
     eprintln!("tract allocations per run: decoder {dec}, encoder (with preprocessing) {enc}");
 }

@@ -328,3 +328,57 @@ fn paper_protocol_runs_on_a_davis_pickle() {
     assert_eq!(json["protocol"], "pointst3r");
     assert!(report.table().contains("mean"));
 }
+
+/// Streaming keeps every frame's encoder tokens only until the last query frame has arrived,
+/// then only the query frames': memory stays flat on a long stream, and the tracks are the
+/// batch tracker's.
+#[test]
+fn streaming_drops_tokens_no_query_needs() {
+    let bundle = Bundle::open(golden().join("tiny")).unwrap();
+    let net = Arc::new(Network::load(&bundle).unwrap());
+    let (images, _, _) = golden_video();
+    let size = images[0].dimensions();
+    let q = [
+        Query {
+            t: 0,
+            x: 10.0,
+            y: 12.0,
+        },
+        Query {
+            t: 2,
+            x: 30.0,
+            y: 20.0,
+        },
+        Query {
+            t: 0,
+            x: 50.0,
+            y: 40.0,
+        },
+    ];
+    let opts = TrackerOptions {
+        threads: 1,
+        ..TrackerOptions::default()
+    };
+    let mut stream = PointTracker::new(net.clone(), size, &q, opts).unwrap();
+    let mut kept = Vec::new();
+    for img in &images {
+        stream.push_frame(img).unwrap();
+        kept.push(stream.kept_tokens());
+    }
+    assert_eq!(kept[..3], [1, 2, 2]);
+    assert!(kept[3..].iter().all(|&k| k == 2), "{kept:?}");
+    assert!(stream.tokens(0).is_some() && stream.tokens(1).is_none());
+    let mut batch = PointTracker::new(net, size, &q, opts).unwrap();
+    batch.push_frames(&images).unwrap();
+    let (a, b) = (stream.tracks().unwrap(), batch.tracks().unwrap());
+    for i in 0..q.len() {
+        for t in 0..images.len() {
+            let (p, r) = (a.get(i, t), b.get(i, t));
+            assert_eq!(
+                (p.x, p.y, p.visible, p.score),
+                (r.x, r.y, r.visible, r.score),
+                "query {i}, frame {t}"
+            );
+        }
+    }
+}

@@ -12,7 +12,10 @@
 //!
 //! Streaming: [`PointTracker::push_frame`] tracks every query whose query frame has arrived
 //! into the new frame, and when a frame is some queries' query frame, tracks those queries
-//! back through the frames already seen (their tokens are kept: a few hundred KB per frame).
+//! back through the frames already seen (their tokens are kept for that: 196 KB per frame for
+//! the small model, 3 MB at full size). Once the last query frame has arrived only the query
+//! frames' tokens are kept, so memory stays flat however long the stream; what grows is the
+//! track buffer (one [`TrackPoint`], 28 bytes, per query and frame; `benches/soak` measures).
 //! Batch: [`PointTracker::push_frames`] encodes several frames at once, two (or
 //! [`TrackerOptions::threads`]) in flight.
 //!
@@ -329,7 +332,8 @@ pub struct PointTracker {
     frame_size: (u32, u32),
     n: usize,
     groups: Vec<Group>,
-    tokens: Vec<Tokens>,
+    /// Per frame pushed, its encoder tokens while they may still be needed (module docs).
+    tokens: Vec<Option<Tokens>>,
     /// `[frames, n]`, frame-major.
     points: Vec<TrackPoint>,
     sessions: Vec<Session>,
@@ -454,9 +458,16 @@ impl PointTracker {
         self.tokens.len()
     }
 
-    /// Frame `t`'s encoder tokens.
-    pub fn tokens(&self, t: usize) -> &Tokens {
-        &self.tokens[t]
+    /// Frame `t`'s encoder tokens, while they are kept: every frame's until the last query
+    /// frame has arrived (queries starting later are tracked back through them), after that
+    /// only the query frames'.
+    pub fn tokens(&self, t: usize) -> Option<&Tokens> {
+        self.tokens.get(t).and_then(Option::as_ref)
+    }
+
+    /// Frames whose tokens are kept (see [`PointTracker::tokens`]).
+    pub fn kept_tokens(&self) -> usize {
+        self.tokens.iter().filter(|t| t.is_some()).count()
     }
 
     /// Frame `t`'s points, one per query ([`TrackPoint::PENDING`] for queries whose query
@@ -504,7 +515,7 @@ impl PointTracker {
         for chunk in frames.chunks(self.sessions.len()) {
             let encoded = parallel(&mut self.sessions, chunk, |s, f| net.encode_in(s, f));
             for tok in encoded {
-                self.tokens.push(tok?);
+                self.tokens.push(Some(tok?));
             }
         }
         let last = self.tokens.len();
@@ -531,7 +542,20 @@ impl PointTracker {
                 }
             }
         }
-        self.run_pairs(&work)
+        self.run_pairs(&work)?;
+        // Once every query frame has arrived, no pair will read another frame's tokens again.
+        if self.groups.iter().all(|g| g.frame < last) {
+            let mut is_query = vec![false; last];
+            for g in &self.groups {
+                is_query[g.frame] = true;
+            }
+            for (t, tok) in self.tokens.iter_mut().enumerate() {
+                if !is_query[t] {
+                    *tok = None;
+                }
+            }
+        }
+        Ok(())
     }
 
     fn run_pairs(&mut self, work: &[(usize, usize)]) -> Result<()> {
@@ -543,9 +567,15 @@ impl PointTracker {
         for chunk in work.chunks(self.sessions.len()) {
             let outs = parallel(&mut self.sessions, chunk, |s, &(g, t)| {
                 let q = qframes[g];
-                let out = net.decode_in(s, &tokens[q], &tokens[t])?;
+                let kept = |k: usize| {
+                    tokens[k].as_ref().ok_or_else(|| {
+                        Error::Invalid(format!("internal: frame {k}'s tokens were dropped"))
+                    })
+                };
+                let (tq, tt) = (kept(q)?, kept(t)?);
+                let out = net.decode_in(s, tq, tt)?;
                 let pm = if three_d {
-                    Some(net.pointmap_in(s, &tokens[q], &tokens[t], &out)?)
+                    Some(net.pointmap_in(s, tq, tt, &out)?)
                 } else {
                     None
                 };
