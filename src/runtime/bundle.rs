@@ -235,6 +235,7 @@ impl Bundle {
 
     fn check_files(&self, verify: bool) -> Result<()> {
         let dir = std::fs::canonicalize(&self.dir).map_err(|e| Error::io(&self.dir, e))?;
+        let mut to_hash = Vec::new();
         for (name, spec) in &self.manifest.files {
             let mut parts = Path::new(name).components();
             let plain = matches!(
@@ -277,17 +278,42 @@ impl Bundle {
                 ));
             }
             if verify {
-                let got = sha256_file(&path)?;
-                if !got.eq_ignore_ascii_case(&spec.sha256) {
-                    return Err(Error::format(
-                        &path,
-                        format!(
-                            "SHA-256 {got}, model.json says {} (corrupt or replaced?)",
-                            spec.sha256
-                        ),
-                    ));
-                }
+                to_hash.push((real, meta, spec));
             }
+        }
+        // Files verified before, unchanged since (same size and modification time), are not
+        // hashed again; the others are hashed in parallel.
+        let mut record = super::verified::Record::load();
+        let results: Vec<Result<Option<(PathBuf, std::fs::Metadata, String)>>> = {
+            use rayon::prelude::*;
+            to_hash
+                .into_par_iter()
+                .map(|(real, meta, spec)| {
+                    if record.is_verified(&real, &meta, &spec.sha256) {
+                        return Ok(None);
+                    }
+                    let got = sha256_file(&real)?;
+                    if !got.eq_ignore_ascii_case(&spec.sha256) {
+                        return Err(Error::format(
+                            &real,
+                            format!(
+                                "SHA-256 {got}, model.json says {} (corrupt or replaced?)",
+                                spec.sha256
+                            ),
+                        ));
+                    }
+                    Ok(Some((real, meta, got)))
+                })
+                .collect()
+        };
+        let mut fresh = false;
+        for r in results {
+            if let Some((real, meta, sha)) = r? {
+                fresh |= record.insert(&real, &meta, &sha);
+            }
+        }
+        if fresh {
+            record.save();
         }
         Ok(())
     }
@@ -385,6 +411,7 @@ impl Bundle {
 
 /// Hex SHA-256 of a file, streamed.
 pub fn sha256_file(path: &Path) -> Result<String> {
+    super::verified::count_hash();
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut h = sha2::Sha256::new();
     let mut buf = vec![0u8; 1 << 20];

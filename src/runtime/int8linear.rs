@@ -587,6 +587,9 @@ fn write_cache(path: &std::path::Path, cache: &Cache) {
     }
 }
 
+/// Serialises [`swap_int8_layers`] passes of graphs loading in parallel.
+static SWAP_PASS: Mutex<()> = Mutex::new(());
+
 /// Measurements made in this process, by shape key (a graph loaded twice measures once).
 static MEASURED: Mutex<Option<HashMap<String, Int8Kernel>>> = Mutex::new(None);
 
@@ -609,6 +612,9 @@ pub fn swap_int8_layers(
         return Ok(Vec::new());
     }
     let policy = policy.resolve()?;
+    // Graphs load in parallel: one pass at a time here, so that measurements do not run
+    // against each other and every pass sees the cache entries the previous one wrote.
+    let _one_at_a_time = SWAP_PASS.lock().unwrap_or_else(|e| e.into_inner());
     let key = cpu_key();
     let path = cache_path();
     let mut cache = match (&policy, &path) {

@@ -11,6 +11,7 @@ pub mod qops;
 pub mod resize;
 pub mod sgemm;
 pub mod tracker;
+pub mod verified;
 
 pub use bundle::Bundle;
 pub use net::{LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens};

@@ -222,12 +222,6 @@ impl Network {
             Ok((bundle.dir().join(&spec.file), spec))
         };
         let (epath, espec) = graph("encoder")?;
-        let encoder = load_plan(
-            &epath,
-            &[espec.inputs[0].shape.clone()],
-            None,
-            opts.int8_kernel,
-        )?;
         let (dpath, dspec) = graph("decoder")?;
         let dec_inputs: Vec<Vec<usize>> = dspec.inputs.iter().map(|t| t.shape.clone()).collect();
         let tokens_shape = &espec.outputs[0].shape;
@@ -251,7 +245,6 @@ impl Network {
                     || (opts.pointmap && matches!(*n, "hooks1" | "hooks2"))
             })
             .collect();
-        let decoder = load_plan(&dpath, &dec_inputs, Some(&read), opts.int8_kernel)?;
         let pos = |name: &str| read.iter().position(|n| *n == name);
         let desc1 = pos("desc1").expect("validated by Bundle::open");
         let desc1_shape = &dspec
@@ -261,7 +254,8 @@ impl Network {
             .expect("validated by Bundle::open")
             .shape;
         let mut pmpath = bundle.dir().join("pointmap.onnx");
-        let pointmap = if opts.pointmap {
+        let mut pm_shapes = None;
+        if opts.pointmap {
             let (path, pspec) = graph("pointmap")?;
             pmpath = path;
             let names: Vec<&str> = pspec.inputs.iter().map(|t| t.name.as_str()).collect();
@@ -281,11 +275,33 @@ impl Network {
                     ),
                 ));
             }
-            let shapes: Vec<Vec<usize>> = pspec.inputs.iter().map(|t| t.shape.clone()).collect();
-            Some(load_plan(&pmpath, &shapes, None, opts.int8_kernel)?)
-        } else {
-            None
-        };
+            pm_shapes = Some(
+                pspec
+                    .inputs
+                    .iter()
+                    .map(|t| t.shape.clone())
+                    .collect::<Vec<_>>(),
+            );
+        }
+        // The graphs are parsed and optimised in parallel (tract's passes are single-threaded):
+        // the encoder and the pointmap graph beside the decoder.
+        let enc_inputs = [espec.inputs[0].shape.clone()];
+        let (encoder, decoder, pointmap) = std::thread::scope(|s| {
+            let enc = s.spawn(|| load_plan(&epath, &enc_inputs, None, opts.int8_kernel));
+            let pm = pm_shapes
+                .as_ref()
+                .map(|shapes| s.spawn(|| load_plan(&pmpath, shapes, None, opts.int8_kernel)));
+            let dec = load_plan(&dpath, &dec_inputs, Some(&read), opts.int8_kernel);
+            let join = |h: std::thread::ScopedJoinHandle<'_, Result<Plan>>| {
+                h.join().unwrap_or_else(|_| {
+                    Err(Error::Invalid(
+                        "internal: a graph-loading thread panicked".into(),
+                    ))
+                })
+            };
+            (join(enc), dec, pm.map(join))
+        });
+        let (encoder, decoder, pointmap) = (encoder?, decoder?, pointmap.transpose()?);
         let index = DecoderIndex {
             desc1,
             desc2: pos("desc2").expect("validated by Bundle::open"),
