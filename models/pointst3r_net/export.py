@@ -197,9 +197,14 @@ def export_bundle(net: PointSt3RNet, out_dir, *, name: str | None = None, source
         "source": source or {"checkpoint": None, "note": "random initialisation"},
         "exporter": f"pointst3r_net {__version__}, torch {torch.__version__}",
     }
-    with open(out_dir / "model.json", "w") as f:
+    # Last and atomically: a folder without model.json is not a bundle (an interrupted export).
+    tmp = out_dir / "model.json.partial"
+    with open(tmp, "w") as f:
         json.dump(meta, f, indent=2)
         f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, out_dir / "model.json")
     return meta
 
 
