@@ -529,17 +529,7 @@ fn candidates() -> Vec<Int8Kernel> {
 }
 
 fn cache_path() -> Option<PathBuf> {
-    match std::env::var_os("POINTST3R_KERNEL_CACHE") {
-        Some(v) if v == "off" => None,
-        Some(v) if !v.is_empty() => Some(PathBuf::from(v)),
-        _ => {
-            let base = std::env::var_os("XDG_CACHE_HOME")
-                .filter(|v| !v.is_empty())
-                .map(PathBuf::from)
-                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))?;
-            Some(base.join("pointst3r").join("int8-kernels.json"))
-        }
-    }
+    super::user_cache_file("POINTST3R_KERNEL_CACHE", "int8-kernels.json")
 }
 
 /// Bumped whenever a kernel of ours changes speed: older measurements are then ignored.

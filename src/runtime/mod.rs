@@ -18,3 +18,20 @@ pub use net::{LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Token
 pub use tracker::{
     ModelTracker, PixelConvention, PointTracker, Query, TrackPoint, TrackerOptions, Tracks,
 };
+
+/// A per-user cache file: `$<var>` if set (`off`: none), else
+/// `$XDG_CACHE_HOME/pointst3r/<name>`, else `~/.cache/pointst3r/<name>`.
+pub(crate) fn user_cache_file(var: &str, name: &str) -> Option<std::path::PathBuf> {
+    use std::path::PathBuf;
+    match std::env::var_os(var) {
+        Some(v) if v == "off" => None,
+        Some(v) if !v.is_empty() => Some(PathBuf::from(v)),
+        _ => {
+            let base = std::env::var_os("XDG_CACHE_HOME")
+                .filter(|v| !v.is_empty())
+                .map(PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))?;
+            Some(base.join("pointst3r").join(name))
+        }
+    }
+}

@@ -56,17 +56,7 @@ pub struct Record {
 }
 
 fn record_path() -> Option<PathBuf> {
-    match std::env::var_os("POINTST3R_VERIFY_CACHE") {
-        Some(v) if v == "off" => None,
-        Some(v) if !v.is_empty() => Some(PathBuf::from(v)),
-        _ => {
-            let base = std::env::var_os("XDG_CACHE_HOME")
-                .filter(|v| !v.is_empty())
-                .map(PathBuf::from)
-                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))?;
-            Some(base.join("pointst3r").join("verified.json"))
-        }
-    }
+    super::user_cache_file("POINTST3R_VERIFY_CACHE", "verified.json")
 }
 
 fn nanos(t: std::io::Result<SystemTime>) -> Option<u128> {
