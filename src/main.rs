@@ -8,7 +8,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use pointst3r::data::{self, Format};
-use pointst3r::eval::{self, PredictionWriter, PredictionsFile, StaticTracker, Tracker};
+use pointst3r::eval::{self, MergedPredictions, PredictionWriter, StaticTracker, Tracker};
 use pointst3r::frames::FrameSource;
 use pointst3r::metrics::QueryMode;
 use pointst3r::runtime::{Bundle, ModelTracker, Network, PointTracker, TrackerOptions};
@@ -274,9 +274,15 @@ struct EvalArgs {
     /// Pairs in flight at once (with --model; default: the number of cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Score a tracker's predictions (an .npz in the layout of the README).
+    /// Score a tracker's predictions (an .npz in the layout of the README); several files
+    /// (e.g. one per shard) are merged: together they must hold every video exactly once.
+    #[arg(long, num_args = 1..)]
+    predictions: Vec<PathBuf>,
+    /// Evaluate only shard K of N (videos K, K+N, K+2N, ...; K from 0), for N independent
+    /// jobs: each writes its --write-predictions file, and `eval --predictions` on all of them
+    /// scores the whole dataset.
     #[arg(long)]
-    predictions: Option<PathBuf>,
+    shard: Option<pointst3r::eval::Shard>,
     /// Write the metrics as JSON to this file.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -499,11 +505,15 @@ fn parse_range(s: &str) -> Result<(usize, usize)> {
 fn cmd_eval(a: EvalArgs) -> Result<()> {
     let ds_path = a.dataset.dataset.as_path();
     let mut inputs = vec![ds_path];
-    if let Some(p) = &a.predictions {
-        inputs.push(p);
-    }
+    inputs.extend(a.predictions.iter().map(PathBuf::as_path));
     for out in [&a.json, &a.write_predictions].into_iter().flatten() {
         check_output(out, a.force, &inputs)?;
+    }
+    if a.shard.is_some() && a.write_predictions.is_none() && a.predictions.is_empty() {
+        bail!(
+            "--shard evaluates part of the dataset: give --write-predictions FILE so that \
+             `eval --predictions` can merge the shards' files"
+        );
     }
     let ds = data::open(ds_path, a.dataset.format)
         .with_context(|| format!("opening dataset {}", ds_path.display()))?;
@@ -511,13 +521,20 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     if a.protocol == Protocol::Pointst3r {
         return eval_pointst3r(&a, ds.as_ref(), &mp);
     }
-    let mut tracker: Box<dyn Tracker> = match (&a.tracker, &a.predictions) {
-        (None, None) => Box::new(eval_model_tracker(&a, &mp)?),
-        (_, Some(p)) => Box::new(
-            PredictionsFile::open(p)
-                .with_context(|| format!("opening predictions {}", p.display()))?,
-        ),
-        (Some(t), None) if t == "static" => Box::new(StaticTracker),
+    let shard = a.shard.unwrap_or(eval::Shard::ALL);
+    let mut tracker: Box<dyn Tracker> = match (&a.tracker, a.predictions.is_empty()) {
+        (None, true) => Box::new(eval_model_tracker(&a, &mp)?),
+        (_, false) => {
+            let merged = MergedPredictions::open(&a.predictions)?;
+            let names: Vec<&str> = shard
+                .videos(ds.len())
+                .into_iter()
+                .map(|i| ds.name(i))
+                .collect();
+            merged.check_covers(&names)?;
+            Box::new(merged)
+        }
+        (Some(t), true) if t == "static" => Box::new(StaticTracker),
         _ => bail!("give --tracker static or --predictions FILE"),
     };
     let mut writer = a
@@ -525,11 +542,12 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         .as_deref()
         .map(PredictionWriter::create)
         .transpose()?;
-    let pb = mp.add(bar(ds.len() as u64, "eval"));
-    let report = eval::evaluate(
+    let pb = mp.add(bar(shard.videos(ds.len()).len() as u64, "eval"));
+    let report = eval::evaluate_shard(
         ds.as_ref(),
         tracker.as_mut(),
         a.query_mode,
+        shard,
         writer.as_mut(),
         &mut |name| {
             pb.set_message(name.to_string());
@@ -583,7 +601,13 @@ fn eval_pointst3r(
     ds: &dyn data::Dataset,
     mp: &indicatif::MultiProgress,
 ) -> Result<()> {
-    if a.tracker.is_some() || a.predictions.is_some() {
+    if a.shard.is_some() {
+        bail!(
+            "--shard merges tapnet-protocol predictions files; --protocol pointst3r scores \
+             the whole dataset in one run"
+        );
+    }
+    if a.tracker.is_some() || !a.predictions.is_empty() {
         bail!(
             "--protocol pointst3r tracks with a model (its coordinates are the network's pixels): \
              drop --tracker / --predictions, or use --protocol tapnet"
@@ -693,38 +717,9 @@ fn draw_video(
     Ok(())
 }
 
-/// The committed default bundle at `precision` (fp32 when `None`): for fp32
-/// `$POINTST3R_MODEL` if set, else `models/pointst3r-small` (`-fp16`, `-int8` for the
-/// variants) of this source tree, else of the current folder.
+/// The committed default bundle (the library's [`pointst3r::runtime::bundle::default_dir`]).
 fn default_model(precision: Option<&str>) -> Result<PathBuf> {
-    let suffix = match precision.unwrap_or("fp32") {
-        "fp32" => {
-            if let Some(p) = std::env::var_os("POINTST3R_MODEL") {
-                return Ok(PathBuf::from(p));
-            }
-            String::new()
-        }
-        p => format!("-{p}"),
-    };
-    let name = format!("models/pointst3r-small{suffix}");
-    let candidates = [
-        Path::new(env!("CARGO_MANIFEST_DIR")).join(&name),
-        PathBuf::from(&name),
-    ];
-    candidates
-        .iter()
-        .find(|p| p.join("model.json").is_file())
-        .cloned()
-        .with_context(|| {
-            format!(
-                "no --model given and the default bundle is missing (looked in {})",
-                candidates
-                    .iter()
-                    .map(|p| p.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )
-        })
+    Ok(pointst3r::runtime::bundle::default_dir(precision)?)
 }
 
 fn cmd_track(a: TrackArgs) -> Result<()> {

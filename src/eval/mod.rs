@@ -17,9 +17,16 @@
 //! * `<name>/tracks` float32 `[n, T, 2]`: predicted (x, y), normalised, raster convention
 //!   ((0, 0) is the top-left corner of the top-left pixel).
 //! * `<name>/occluded` bool `[n, T]`: predicted occlusion.
+//!
+//! # Sharding
+//! [`Shard`] `K/N` is videos K, K+N, K+2N, ... of the dataset's order: `N` independent jobs (a
+//! Slurm array, Dask or Ray tasks) each evaluate one shard and write its predictions file;
+//! [`MergedPredictions`] then scores any set of files that together hold every video exactly
+//! once (missing, duplicated and unknown videos are refused, by name).
 
 pub mod pointst3r;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array3, ArrayView2, Axis};
@@ -188,6 +195,197 @@ impl Tracker for PredictionsFile {
     }
 }
 
+/// Several predictions files read as one tracker: each video's predictions come from the one
+/// file that holds them.
+pub struct MergedPredictions {
+    files: Vec<PredictionsFile>,
+    /// Video name -> index into `files`.
+    owner: BTreeMap<String, usize>,
+}
+
+/// At most this many names are spelled out in an error listing videos.
+const NAMES_SHOWN: usize = 8;
+
+fn name_list(names: &[&str]) -> String {
+    let mut s = names
+        .iter()
+        .take(NAMES_SHOWN)
+        .map(|n| format!("`{n}`"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    if names.len() > NAMES_SHOWN {
+        s.push_str(&format!(" and {} more", names.len() - NAMES_SHOWN));
+    }
+    s
+}
+
+impl MergedPredictions {
+    /// Opens `paths`; a video held by two of them (or a path given twice) is refused.
+    pub fn open(paths: &[PathBuf]) -> Result<Self> {
+        if paths.is_empty() {
+            return Err(Error::Invalid("no predictions files given".into()));
+        }
+        let mut files = Vec::with_capacity(paths.len());
+        let mut owner: BTreeMap<String, usize> = BTreeMap::new();
+        let mut dup: Vec<(String, usize, usize)> = Vec::new();
+        for (i, p) in paths.iter().enumerate() {
+            let f = PredictionsFile::open(p)?;
+            let videos = f.videos();
+            if videos.is_empty() {
+                return Err(Error::format(
+                    p,
+                    "holds no predictions (no `<video>/tracks` array): not a predictions file",
+                ));
+            }
+            for v in videos {
+                if let Some(&j) = owner.get(&v) {
+                    dup.push((v, j, i));
+                } else {
+                    owner.insert(v, i);
+                }
+            }
+            files.push(f);
+        }
+        if !dup.is_empty() {
+            let (v, a, b) = &dup[0];
+            let names: Vec<&str> = dup.iter().map(|d| d.0.as_str()).collect();
+            return Err(Error::Invalid(format!(
+                "{} video(s) have predictions in more than one file: {} (`{v}` is in both {} and {}); \
+                 each video must come from exactly one file",
+                dup.len(),
+                name_list(&names),
+                paths[*a].display(),
+                paths[*b].display()
+            )));
+        }
+        Ok(MergedPredictions { files, owner })
+    }
+
+    /// Videos with predictions, by name.
+    pub fn videos(&self) -> impl Iterator<Item = &str> {
+        self.owner.keys().map(String::as_str)
+    }
+
+    /// Checks that the files hold exactly the videos `names` (those about to be scored): a
+    /// missing video, or one the dataset does not have, is refused, naming them.
+    pub fn check_covers(&self, names: &[&str]) -> Result<()> {
+        let want: std::collections::BTreeSet<&str> = names.iter().copied().collect();
+        let missing: Vec<&str> = names
+            .iter()
+            .copied()
+            .filter(|n| !self.owner.contains_key(*n))
+            .collect();
+        let extra: Vec<&str> = self.videos().filter(|n| !want.contains(n)).collect();
+        let files = || {
+            self.files
+                .iter()
+                .map(|f| f.reader.path().display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        if !missing.is_empty() {
+            return Err(Error::Invalid(format!(
+                "the predictions files ({}) cover {} of the {} videos; missing: {} \
+                 (a shard that did not finish, or not given)",
+                files(),
+                names.len() - missing.len(),
+                names.len(),
+                name_list(&missing)
+            )));
+        }
+        if !extra.is_empty() {
+            return Err(Error::Invalid(format!(
+                "the predictions files ({}) hold {} video(s) the dataset (or shard) does not have: {} \
+                 (predictions for another dataset?)",
+                files(),
+                extra.len(),
+                name_list(&extra)
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl Tracker for MergedPredictions {
+    fn name(&self) -> String {
+        match self.files.as_slice() {
+            [one] => one.name(),
+            files => format!("predictions ({} files)", files.len()),
+        }
+    }
+
+    fn predict(&mut self, video: &Video, queries: &QuerySet) -> Result<Prediction> {
+        match self.owner.get(&video.name) {
+            Some(&i) => self.files[i].predict(video, queries),
+            None => Err(Error::Invalid(format!(
+                "no predictions file holds video `{}`",
+                video.name
+            ))),
+        }
+    }
+}
+
+impl PredictionsFile {
+    /// The videos this file holds predictions for (those with a `<name>/tracks` array).
+    pub fn videos(&self) -> Vec<String> {
+        self.reader
+            .keys()
+            .iter()
+            .filter_map(|k| k.strip_suffix("/tracks").map(str::to_string))
+            .collect()
+    }
+}
+
+/// One of `n` slices of a dataset's videos: videos `k`, `k + n`, `k + 2n`, ... (`0 <= k < n`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub k: usize,
+    pub n: usize,
+}
+
+impl Shard {
+    /// Every video.
+    pub const ALL: Shard = Shard { k: 0, n: 1 };
+
+    /// A shard, checked (`n >= 1`, `k < n`).
+    pub fn new(k: usize, n: usize) -> Result<Self> {
+        if n == 0 || k >= n {
+            return Err(Error::Invalid(format!(
+                "shard {k}/{n}: give K/N with N >= 1 and 0 <= K < N (K counts from 0)"
+            )));
+        }
+        Ok(Shard { k, n })
+    }
+
+    /// The indices of the videos of a `len`-video dataset in this shard (empty when `k >= len`).
+    pub fn videos(&self, len: usize) -> Vec<usize> {
+        (self.k..len).step_by(self.n).collect()
+    }
+}
+
+impl std::str::FromStr for Shard {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = || Error::Invalid(format!("shard `{s}`: expected K/N, e.g. 0/4"));
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let k: usize = k.trim().parse().map_err(|_| bad())?;
+        let n: usize = n.trim().parse().map_err(|_| bad())?;
+        Shard::new(k, n)
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.k, self.n)
+    }
+}
+
+impl Serialize for Shard {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
 fn query_mode_hint(q: &QuerySet) -> &'static str {
     // Strided sampling can repeat a track; first never does.
     let mut seen = std::collections::HashSet::new();
@@ -269,6 +467,9 @@ pub struct Report {
     pub dataset: PathBuf,
     pub tracker: String,
     pub query_mode: QueryMode,
+    /// The shard evaluated (absent: the whole dataset).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
     pub videos: Vec<VideoReport>,
     /// Plain mean over videos (tapnet's benchmark score).
     pub mean: Metrics,
@@ -332,14 +533,35 @@ pub fn evaluate(
     dataset: &dyn Dataset,
     tracker: &mut dyn Tracker,
     mode: QueryMode,
+    predictions: Option<&mut PredictionWriter>,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Report> {
+    evaluate_shard(dataset, tracker, mode, Shard::ALL, predictions, progress)
+}
+
+/// [`evaluate`] on the videos of `shard` only (the report's mean is over those).
+pub fn evaluate_shard(
+    dataset: &dyn Dataset,
+    tracker: &mut dyn Tracker,
+    mode: QueryMode,
+    shard: Shard,
     mut predictions: Option<&mut PredictionWriter>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<Report> {
     if dataset.is_empty() {
         return Err(Error::format(dataset.path(), "the dataset holds no videos"));
     }
-    let mut videos = Vec::with_capacity(dataset.len());
-    for i in 0..dataset.len() {
+    let indices = shard.videos(dataset.len());
+    if indices.is_empty() {
+        return Err(Error::Invalid(format!(
+            "shard {shard} holds no videos: {} has {} (use at most {} shards)",
+            dataset.path().display(),
+            dataset.len(),
+            dataset.len()
+        )));
+    }
+    let mut videos = Vec::with_capacity(indices.len());
+    for i in indices {
         let video = dataset.video(i)?;
         let queries = metrics::sample_queries(video.occluded.view(), video.tracks.view(), mode)?;
         let pred = tracker.predict(&video, &queries)?;
@@ -391,11 +613,31 @@ pub fn evaluate(
         dataset: dataset.path().to_path_buf(),
         tracker: tracker.name(),
         query_mode: mode,
+        shard: (shard != Shard::ALL).then_some(shard),
         videos,
         mean,
         dynamic,
         static_,
     })
+}
+
+/// Scores the predictions files `paths` (together holding every video of `shard` exactly once,
+/// checked before anything is scored) on `dataset`.
+pub fn score_predictions(
+    dataset: &dyn Dataset,
+    paths: &[PathBuf],
+    mode: QueryMode,
+    shard: Shard,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Report> {
+    let mut merged = MergedPredictions::open(paths)?;
+    let names: Vec<&str> = shard
+        .videos(dataset.len())
+        .into_iter()
+        .map(|i| dataset.name(i))
+        .collect();
+    merged.check_covers(&names)?;
+    evaluate_shard(dataset, &mut merged, mode, shard, None, progress)
 }
 
 /// The headline metrics, in the order tables print them.
@@ -532,6 +774,152 @@ mod tests {
         let j: serde_json::Value = serde_json::from_str(&r.to_json()).unwrap();
         assert_eq!(j["mean"]["average_pts_within_thresh"], 0.5);
         assert_eq!(j["videos"][0]["name"], "v");
+    }
+
+    struct Many(Vec<Video>);
+    impl Dataset for Many {
+        fn format(&self) -> crate::data::Format {
+            crate::data::Format::Synth
+        }
+        fn path(&self) -> &Path {
+            Path::new("mem")
+        }
+        fn len(&self) -> usize {
+            self.0.len()
+        }
+        fn name(&self, i: usize) -> &str {
+            &self.0[i].name
+        }
+        fn video(&self, i: usize) -> Result<Video> {
+            Ok(self.0[i].clone())
+        }
+    }
+
+    #[test]
+    fn shards_parse_and_slice() {
+        let s: Shard = "1/4".parse().unwrap();
+        assert_eq!(s, Shard { k: 1, n: 4 });
+        assert_eq!(s.videos(10), vec![1, 5, 9]);
+        assert_eq!(s.to_string(), "1/4");
+        assert_eq!(Shard::ALL.videos(3), vec![0, 1, 2]);
+        assert_eq!(
+            "3/4".parse::<Shard>().unwrap().videos(3),
+            Vec::<usize>::new()
+        );
+        for bad in ["4/4", "1/0", "a/2", "1", "-1/2", "1/2/3"] {
+            let e = bad.parse::<Shard>().unwrap_err().to_string();
+            assert!(e.contains("shard"), "{bad}: {e}");
+        }
+        // Every video lands in exactly one shard.
+        let mut all: Vec<usize> = (0..3).flat_map(|k| Shard { k, n: 3 }.videos(11)).collect();
+        all.sort_unstable();
+        assert_eq!(all, (0..11).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn sharded_predictions_merge_to_the_whole_evaluation() {
+        // Five videos whose tracks move differently, so per-video scores differ.
+        let videos: Vec<Video> = (0..5)
+            .map(|i| {
+                let d = i as f32 * 0.3;
+                let mut v = video(
+                    vec![
+                        1.0,
+                        1.0,
+                        2.0 + d,
+                        1.0,
+                        3.0 + d,
+                        1.0,
+                        5.0,
+                        5.0,
+                        5.0,
+                        5.0 + d,
+                        5.0,
+                        5.0,
+                    ],
+                    vec![false; 6],
+                    2,
+                    3,
+                );
+                v.name = format!("vid{i}");
+                v
+            })
+            .collect();
+        let ds = Many(videos.clone());
+        let whole = evaluate(&ds, &mut StaticTracker, QueryMode::First, None, &mut |_| {}).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let mut paths = Vec::new();
+        for k in 0..2 {
+            let p = dir.path().join(format!("shard-{k}.npz"));
+            let mut w = PredictionWriter::create(&p).unwrap();
+            let r = evaluate_shard(
+                &ds,
+                &mut StaticTracker,
+                QueryMode::First,
+                Shard { k, n: 2 },
+                Some(&mut w),
+                &mut |_| {},
+            )
+            .unwrap();
+            w.finish().unwrap();
+            assert_eq!(r.videos.len(), if k == 0 { 3 } else { 2 });
+            assert_eq!(r.shard, Some(Shard { k, n: 2 }));
+            paths.push(p);
+        }
+        // Any order of the files gives the whole evaluation.
+        paths.reverse();
+        let merged =
+            score_predictions(&ds, &paths, QueryMode::First, Shard::ALL, &mut |_| {}).unwrap();
+        assert_eq!(merged.mean, whole.mean);
+        assert_eq!(merged.shard, None);
+        let names: Vec<&str> = merged.videos.iter().map(|v| v.name.as_str()).collect();
+        assert_eq!(names, ["vid0", "vid1", "vid2", "vid3", "vid4"]);
+        // A missing shard: the missing videos are named.
+        let e = score_predictions(&ds, &paths[..1], QueryMode::First, Shard::ALL, &mut |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cover 2 of the 5") && e.contains("`vid0`, `vid2`, `vid4`"),
+            "{e}"
+        );
+        // A file given twice: the duplicated videos and both files are named.
+        let twice = vec![paths[0].clone(), paths[1].clone(), paths[0].clone()];
+        let e = score_predictions(&ds, &twice, QueryMode::First, Shard::ALL, &mut |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("more than one file") && e.contains("`vid1`, `vid3`"),
+            "{e}"
+        );
+        assert!(e.contains("shard-1.npz"), "{e}");
+        // Predictions for videos the dataset lacks.
+        let fewer = Many(videos[..4].to_vec());
+        let e = score_predictions(&fewer, &paths, QueryMode::First, Shard::ALL, &mut |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("does not have: `vid4`"), "{e}");
+        // One shard's file scores that shard.
+        let one = score_predictions(
+            &ds,
+            &paths[1..],
+            QueryMode::First,
+            Shard { k: 0, n: 2 },
+            &mut |_| {},
+        )
+        .unwrap();
+        assert_eq!(one.videos.len(), 3);
+        // Too many shards for the dataset.
+        let e = evaluate_shard(
+            &ds,
+            &mut StaticTracker,
+            QueryMode::First,
+            Shard { k: 5, n: 6 },
+            None,
+            &mut |_| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("holds no videos"), "{e}");
     }
 
     #[test]

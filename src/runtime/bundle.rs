@@ -108,6 +108,54 @@ pub fn aspect_warning((fw, fh): (u32, u32), (w, h): (u32, u32)) -> Option<String
     })
 }
 
+/// The committed default bundle at `precision` (`"fp32"`, `"fp16"` or `"int8"`; `None` is
+/// fp32): for fp32 `$POINTST3R_MODEL` if set, else `models/pointst3r-small` (`-fp16`, `-int8`
+/// for the variants) of the source tree this crate was built from, else of the current folder.
+/// Every front end (the CLI, the Python package, the C library) finds the model this way.
+pub fn default_dir(precision: Option<&str>) -> Result<PathBuf> {
+    let suffix = match precision.unwrap_or("fp32") {
+        "fp32" => {
+            if let Some(p) = std::env::var_os("POINTST3R_MODEL").filter(|p| !p.is_empty()) {
+                return Ok(PathBuf::from(p));
+            }
+            ""
+        }
+        "fp16" => "-fp16",
+        "int8" => "-int8",
+        p => {
+            return Err(Error::Invalid(format!(
+                "precision `{p}`: the committed model comes as fp32, fp16 or int8"
+            )))
+        }
+    };
+    let name = format!("models/pointst3r-small{suffix}");
+    let candidates = [
+        Path::new(env!("CARGO_MANIFEST_DIR")).join(&name),
+        PathBuf::from(&name),
+    ];
+    candidates
+        .iter()
+        .find(|p| p.join("model.json").is_file())
+        .cloned()
+        .ok_or_else(|| {
+            Error::io(
+                &candidates[0],
+                std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    format!(
+                        "no model given and the default bundle is missing (looked in {}; \
+                         set $POINTST3R_MODEL or pass a bundle folder)",
+                        candidates
+                            .iter()
+                            .map(|p| p.display().to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ),
+            )
+        })
+}
+
 /// The graphs every bundle has, and what the runtime needs of their interfaces.
 pub const REQUIRED_GRAPHS: [&str; 2] = ["encoder", "decoder"];
 
@@ -120,6 +168,15 @@ impl Bundle {
     /// As [`Bundle::open`]; `verify` false skips the checksums (sizes are still checked).
     pub fn open_with(dir: impl AsRef<Path>, verify: bool) -> Result<Self> {
         let dir = dir.as_ref().to_path_buf();
+        if !dir.exists() {
+            return Err(Error::io(
+                &dir,
+                std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "no such model bundle (a folder holding model.json)",
+                ),
+            ));
+        }
         if !dir.is_dir() {
             return Err(Error::format(
                 &dir,

@@ -1,0 +1,546 @@
+//! The C library of pointst3r: the streaming tracker behind opaque handles.
+//!
+//! Every function returns a [`Pt3Status`] (0 = [`PT3_OK`]) and never unwinds into C: a panic
+//! is caught at the boundary and reported as [`PT3_ERR_PANIC`]. After a failed call,
+//! [`pt3_last_error`] gives the library's message (naming the file and field where there is
+//! one) as a C string, per thread. Null pointers, sizes that do not match and out-of-range
+//! values are refused with [`PT3_ERR_INVALID`] or [`PT3_ERR_NULL`], never read.
+//!
+//! Handles: a [`Pt3Model`] (a loaded bundle, read-only, may be shared by trackers on several
+//! threads) and a [`Pt3Tracker`] (one stream of frames and its queries; one thread at a time).
+//! The header `capi/include/pointst3r.h` is generated from this file by cbindgen.
+
+#![allow(clippy::missing_safety_doc)]
+
+use std::cell::RefCell;
+use std::ffi::{c_char, c_int, CStr, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use pointst3r::runtime::{bundle, Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::Error;
+
+/// A status code: 0 is success, anything else an error whose message [`pt3_last_error`] gives.
+pub type Pt3Status = c_int;
+/// Success.
+pub const PT3_OK: Pt3Status = 0;
+/// A required pointer argument was null.
+pub const PT3_ERR_NULL: Pt3Status = 1;
+/// An argument is out of range or inconsistent (sizes, queries, options).
+pub const PT3_ERR_INVALID: Pt3Status = 2;
+/// A file could not be read (missing bundle, unreadable image).
+pub const PT3_ERR_IO: Pt3Status = 3;
+/// A file is malformed (corrupt bundle, model.json field, image).
+pub const PT3_ERR_FORMAT: Pt3Status = 4;
+/// The caller's output buffer is too small (nothing was written).
+pub const PT3_ERR_BUFFER: Pt3Status = 5;
+/// The library panicked (a bug: please report the message).
+pub const PT3_ERR_PANIC: Pt3Status = 6;
+
+/// Pass as `frame` to [`pt3_tracker_points`] for the latest frame pushed.
+pub const PT3_LATEST: usize = usize::MAX;
+
+/// A loaded model bundle (opaque).
+pub struct Pt3Model {
+    net: Arc<Network>,
+}
+
+/// A tracker: a fixed set of queries followed through frames pushed one at a time (opaque).
+pub struct Pt3Tracker {
+    tracker: PointTracker,
+    size: (u32, u32),
+    /// Frame buffer reused for every push (the library takes packed RGB rows).
+    scratch: Option<image::RgbImage>,
+}
+
+/// One query in one frame.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct Pt3Point {
+    /// Position in raster pixels of the original frame ((0, 0) is the top-left corner of the
+    /// top-left pixel); NaN while the query's frame has not arrived.
+    pub x: f32,
+    pub y: f32,
+    /// 1 if the visibility head calls the point visible, else 0.
+    pub visible: i32,
+    /// Cosine similarity of the match (1 in the query frame; NaN while pending).
+    pub score: f32,
+    /// 3D position in the query frame's camera (NaN unless the tracker has 3D on).
+    pub xyz: [f32; 3],
+}
+
+thread_local! {
+    static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
+}
+
+fn set_error(msg: &str) {
+    let c = CString::new(msg.replace('\0', " ")).unwrap_or_default();
+    LAST_ERROR.with(|e| *e.borrow_mut() = c);
+}
+
+/// A failed call: its status and message.
+struct Fail(Pt3Status, String);
+
+impl From<Error> for Fail {
+    fn from(e: Error) -> Self {
+        let code = match &e {
+            Error::Io { .. } => PT3_ERR_IO,
+            Error::Field { .. } | Error::Format { .. } => PT3_ERR_FORMAT,
+            _ => PT3_ERR_INVALID,
+        };
+        Fail(code, e.to_string())
+    }
+}
+
+fn invalid(msg: impl Into<String>) -> Fail {
+    Fail(PT3_ERR_INVALID, msg.into())
+}
+
+fn null(what: &str) -> Fail {
+    Fail(PT3_ERR_NULL, format!("{what} is a null pointer"))
+}
+
+/// Runs `f`, turning errors and panics into a status and the thread's last error.
+fn guard(f: impl FnOnce() -> Result<(), Fail>) -> Pt3Status {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(Ok(())) => PT3_OK,
+        Ok(Err(Fail(code, msg))) => {
+            set_error(&msg);
+            code
+        }
+        Err(p) => {
+            let msg = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            set_error(&format!("pointst3r panicked: {msg}"));
+            PT3_ERR_PANIC
+        }
+    }
+}
+
+unsafe fn opt_str<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Fail> {
+    if p.is_null() {
+        return Ok(None);
+    }
+    // SAFETY: the caller passes a NUL-terminated string (the header's contract).
+    let s = unsafe { CStr::from_ptr(p) };
+    s.to_str()
+        .map(Some)
+        .map_err(|_| invalid(format!("{what} is not UTF-8")))
+}
+
+/// The library's version, a static NUL-terminated string.
+#[no_mangle]
+pub extern "C" fn pt3_version() -> *const c_char {
+    concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
+}
+
+/// The message of the last failed call on this thread ("" if none). The pointer stays valid
+/// until the next failing call on this thread.
+#[no_mangle]
+pub extern "C" fn pt3_last_error() -> *const c_char {
+    LAST_ERROR.with(|e| e.borrow().as_ptr())
+}
+
+/// Opens and loads a model bundle.
+///
+/// `path`: the bundle folder (holding model.json), or NULL for the committed default model
+/// (`$POINTST3R_MODEL`, else models/pointst3r-small of the source tree) at `precision`
+/// ("fp32", "fp16", "int8"; NULL = fp32; ignored when `path` is given). `three_d` non-zero
+/// also loads the pointmap graph (needed by trackers with 3D on). On success `*out` holds the
+/// model; free it with [`pt3_model_free`].
+#[no_mangle]
+pub unsafe extern "C" fn pt3_model_open(
+    path: *const c_char,
+    precision: *const c_char,
+    three_d: c_int,
+    out: *mut *mut Pt3Model,
+) -> Pt3Status {
+    guard(|| {
+        if out.is_null() {
+            return Err(null("out"));
+        }
+        // SAFETY: `out` is non-null and points to a writable pointer (the header's contract).
+        unsafe { *out = std::ptr::null_mut() };
+        // SAFETY: NUL-terminated strings or null (the header's contract).
+        let path = unsafe { opt_str(path, "path") }?;
+        let precision = unsafe { opt_str(precision, "precision") }?;
+        let dir = match path {
+            Some(p) => PathBuf::from(p),
+            None => bundle::default_dir(precision)?,
+        };
+        let b = Bundle::open(&dir)?;
+        let opts = TrackerOptions {
+            three_d: three_d != 0,
+            ..TrackerOptions::default()
+        };
+        let net = Network::load_with(&b, opts.load_options())?;
+        let model = Box::new(Pt3Model { net: Arc::new(net) });
+        // SAFETY: checked non-null above.
+        unsafe { *out = Box::into_raw(model) };
+        Ok(())
+    })
+}
+
+/// The network's input size (frames of any size are resized to it).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_model_input_size(
+    model: *const Pt3Model,
+    width: *mut u32,
+    height: *mut u32,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_model_open or null (the header's contract).
+        let m = unsafe { model.as_ref() }.ok_or_else(|| null("model"))?;
+        if width.is_null() || height.is_null() {
+            return Err(null("width or height"));
+        }
+        let (w, h) = m.net.input_size();
+        // SAFETY: both checked non-null.
+        unsafe {
+            *width = w;
+            *height = h;
+        }
+        Ok(())
+    })
+}
+
+/// Frees a model (NULL is ignored). Trackers made from it keep what they need and stay usable.
+#[no_mangle]
+pub unsafe extern "C" fn pt3_model_free(model: *mut Pt3Model) {
+    if !model.is_null() {
+        // SAFETY: a handle from pt3_model_open, freed once (the header's contract).
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(model) })));
+    }
+}
+
+/// Creates a tracker for frames of `width` x `height` pixels.
+///
+/// `queries`: `n_queries` rows of 3 floats (t, x, y): the frame index the query starts in and
+/// the point in raster pixels of that frame (0 <= x <= width, 0 <= y <= height). `threads`:
+/// pairs decoded at once (0 = the number of cores). `three_d` non-zero fills each point's xyz
+/// (the model must have been opened with 3D). On success `*out` holds the tracker; free it
+/// with [`pt3_tracker_free`].
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_new(
+    model: *const Pt3Model,
+    width: u32,
+    height: u32,
+    queries: *const f32,
+    n_queries: usize,
+    threads: u32,
+    three_d: c_int,
+    out: *mut *mut Pt3Tracker,
+) -> Pt3Status {
+    guard(|| {
+        if out.is_null() {
+            return Err(null("out"));
+        }
+        // SAFETY: checked non-null; a writable pointer (the header's contract).
+        unsafe { *out = std::ptr::null_mut() };
+        // SAFETY: a handle from pt3_model_open or null.
+        let m = unsafe { model.as_ref() }.ok_or_else(|| null("model"))?;
+        if n_queries == 0 {
+            return Err(invalid("n_queries is 0: give at least one query"));
+        }
+        if queries.is_null() {
+            return Err(null("queries"));
+        }
+        let len = n_queries
+            .checked_mul(3)
+            .filter(|&l| l <= isize::MAX as usize / 4)
+            .ok_or_else(|| invalid(format!("n_queries {n_queries} is too large")))?;
+        // SAFETY: non-null, `n_queries * 3` floats (the header's contract); length checked.
+        let rows = unsafe { std::slice::from_raw_parts(queries, len) };
+        let mut q = Vec::with_capacity(n_queries);
+        for (i, r) in rows.chunks_exact(3).enumerate() {
+            let t = r[0];
+            if !(t.is_finite() && t >= 0.0 && t.fract() == 0.0 && t < 1e9) {
+                return Err(invalid(format!(
+                    "query {i}: frame index {t} is not a whole number >= 0"
+                )));
+            }
+            q.push(Query {
+                t: t as usize,
+                x: r[1],
+                y: r[2],
+            });
+        }
+        let mut opts = TrackerOptions {
+            three_d: three_d != 0,
+            ..TrackerOptions::default()
+        };
+        if threads > 0 {
+            opts.threads = threads as usize;
+        }
+        let tracker = PointTracker::new(m.net.clone(), (width, height), &q, opts)?;
+        let t = Box::new(Pt3Tracker {
+            tracker,
+            size: (width, height),
+            scratch: None,
+        });
+        // SAFETY: checked non-null above.
+        unsafe { *out = Box::into_raw(t) };
+        Ok(())
+    })
+}
+
+/// Pushes the next frame: `rgb` holds `height` rows of `width` RGB8 pixels, row `y` starting
+/// at `rgb + y * stride` (stride >= 3 * width bytes). Tracks every query whose frame has
+/// arrived into it (and, when this is some queries' frame, those back through the earlier
+/// frames). `frame_index` (may be NULL) receives the new frame's index.
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_push_frame(
+    tracker: *mut Pt3Tracker,
+    rgb: *const u8,
+    width: u32,
+    height: u32,
+    stride: usize,
+    frame_index: *mut usize,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null, used by one thread at a time.
+        let t = unsafe { tracker.as_mut() }.ok_or_else(|| null("tracker"))?;
+        if rgb.is_null() {
+            return Err(null("rgb"));
+        }
+        if (width, height) != t.size {
+            return Err(invalid(format!(
+                "the frame is {width}x{height}, the tracker was created for {}x{} frames",
+                t.size.0, t.size.1
+            )));
+        }
+        let row = width as usize * 3;
+        if stride < row {
+            return Err(invalid(format!(
+                "stride {stride} is less than 3 * width = {row} bytes"
+            )));
+        }
+        let total = stride
+            .checked_mul(height as usize - 1)
+            .and_then(|s| s.checked_add(row))
+            .filter(|&l| l <= isize::MAX as usize)
+            .ok_or_else(|| invalid("stride * height overflows"))?;
+        // SAFETY: non-null; the caller provides `(height - 1) * stride + 3 * width` readable
+        // bytes (the header's contract); the length is checked for overflow above.
+        let src = unsafe { std::slice::from_raw_parts(rgb, total) };
+        let img = t
+            .scratch
+            .get_or_insert_with(|| image::RgbImage::new(width, height));
+        for (y, dst) in img.chunks_exact_mut(row).enumerate() {
+            dst.copy_from_slice(&src[y * stride..y * stride + row]);
+        }
+        let idx = t.tracker.push_frame(img)?;
+        if !frame_index.is_null() {
+            // SAFETY: checked non-null; a writable size_t (the header's contract).
+            unsafe { *frame_index = idx };
+        }
+        Ok(())
+    })
+}
+
+/// Copies frame `frame`'s points (one per query, in query order) into `out`, which has room
+/// for `capacity` points. `frame` is an index below [`pt3_tracker_num_frames`] or
+/// [`PT3_LATEST`]. Points of a frame before a later query frame are filled in when that query
+/// frame arrives; a query whose frame has not arrived reads as NaN. With `capacity` below the
+/// number of queries nothing is copied and [`PT3_ERR_BUFFER`] is returned.
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_points(
+    tracker: *const Pt3Tracker,
+    frame: usize,
+    out: *mut Pt3Point,
+    capacity: usize,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null.
+        let t = unsafe { tracker.as_ref() }.ok_or_else(|| null("tracker"))?;
+        let frames = t.tracker.num_frames();
+        let f = if frame == PT3_LATEST {
+            frames
+                .checked_sub(1)
+                .ok_or_else(|| invalid("no frame has been pushed yet"))?
+        } else {
+            frame
+        };
+        if f >= frames {
+            return Err(invalid(format!(
+                "frame {f} has not been pushed ({frames} frames so far)"
+            )));
+        }
+        let n = t.tracker.num_queries();
+        if capacity < n {
+            return Err(Fail(
+                PT3_ERR_BUFFER,
+                format!("the buffer holds {capacity} points, the tracker has {n} queries"),
+            ));
+        }
+        if out.is_null() {
+            return Err(null("out"));
+        }
+        // SAFETY: non-null with room for `capacity >= n` points (the header's contract).
+        let dst = unsafe { std::slice::from_raw_parts_mut(out, n) };
+        for (d, p) in dst.iter_mut().zip(t.tracker.frame(f)) {
+            *d = Pt3Point {
+                x: p.x,
+                y: p.y,
+                visible: i32::from(p.visible),
+                score: p.score,
+                xyz: p.xyz,
+            };
+        }
+        Ok(())
+    })
+}
+
+/// Frames pushed so far (0 for a null tracker).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_num_frames(tracker: *const Pt3Tracker) -> usize {
+    // SAFETY: a handle from pt3_tracker_new or null.
+    unsafe { tracker.as_ref() }.map_or(0, |t| t.tracker.num_frames())
+}
+
+/// Number of queries (0 for a null tracker).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_num_queries(tracker: *const Pt3Tracker) -> usize {
+    // SAFETY: a handle from pt3_tracker_new or null.
+    unsafe { tracker.as_ref() }.map_or(0, |t| t.tracker.num_queries())
+}
+
+/// Frees a tracker (NULL is ignored).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_free(tracker: *mut Pt3Tracker) {
+    if !tracker.is_null() {
+        // SAFETY: a handle from pt3_tracker_new, freed once (the header's contract).
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(tracker) })));
+    }
+}
+
+/// Decodes a JPEG or PNG file the way the command-line tool does (JPEG byte-identical to
+/// Pillow's decoder) into a new buffer of `*width * *height * 3` RGB8 bytes (stride
+/// `3 * width`). Free the buffer with [`pt3_image_free`].
+#[no_mangle]
+pub unsafe extern "C" fn pt3_image_read(
+    path: *const c_char,
+    rgb: *mut *mut u8,
+    width: *mut u32,
+    height: *mut u32,
+) -> Pt3Status {
+    guard(|| {
+        if rgb.is_null() || width.is_null() || height.is_null() {
+            return Err(null("rgb, width or height"));
+        }
+        // SAFETY: checked non-null.
+        unsafe { *rgb = std::ptr::null_mut() };
+        // SAFETY: a NUL-terminated string or null.
+        let p = unsafe { opt_str(path, "path") }?.ok_or_else(|| null("path"))?;
+        let img = pointst3r::imageio::read_rgb(std::path::Path::new(p))?;
+        let (w, h) = img.dimensions();
+        let buf = img.into_raw().into_boxed_slice();
+        // SAFETY: all three checked non-null; the buffer is freed by pt3_image_free with the
+        // same length (recomputed from the dimensions).
+        unsafe {
+            *width = w;
+            *height = h;
+            *rgb = Box::into_raw(buf).cast();
+        }
+        Ok(())
+    })
+}
+
+/// Frees a buffer from [`pt3_image_read`] (NULL is ignored); `width` and `height` are the
+/// values it returned.
+#[no_mangle]
+pub unsafe extern "C" fn pt3_image_free(rgb: *mut u8, width: u32, height: u32) {
+    if !rgb.is_null() {
+        let len = width as usize * height as usize * 3;
+        // SAFETY: a buffer of exactly `len` bytes from pt3_image_read (the header's contract).
+        let _ = catch_unwind(AssertUnwindSafe(|| {
+            drop(unsafe { Box::from_raw(std::ptr::slice_from_raw_parts_mut(rgb, len)) })
+        }));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn last() -> String {
+        // SAFETY: pt3_last_error returns a valid NUL-terminated string.
+        unsafe { CStr::from_ptr(pt3_last_error()) }
+            .to_string_lossy()
+            .into_owned()
+    }
+
+    #[test]
+    fn null_pointers_and_bad_values_are_refused() {
+        unsafe {
+            assert_eq!(
+                pt3_model_open(std::ptr::null(), std::ptr::null(), 0, std::ptr::null_mut()),
+                PT3_ERR_NULL
+            );
+            assert!(last().contains("out"), "{}", last());
+            let mut m: *mut Pt3Model = std::ptr::null_mut();
+            let missing = CString::new("/nonexistent/bundle").unwrap();
+            assert_eq!(
+                pt3_model_open(missing.as_ptr(), std::ptr::null(), 0, &mut m),
+                PT3_ERR_IO
+            );
+            assert!(m.is_null());
+            assert!(last().contains("/nonexistent/bundle"), "{}", last());
+            let bad = CString::new("fp64").unwrap();
+            assert_eq!(
+                pt3_model_open(std::ptr::null(), bad.as_ptr(), 0, &mut m),
+                PT3_ERR_INVALID
+            );
+            assert!(last().contains("fp64"), "{}", last());
+            let mut t: *mut Pt3Tracker = std::ptr::null_mut();
+            let q = [0.0f32, 1.0, 1.0];
+            assert_eq!(
+                pt3_tracker_new(std::ptr::null(), 8, 8, q.as_ptr(), 1, 0, 0, &mut t),
+                PT3_ERR_NULL
+            );
+            let mut idx = 0usize;
+            let px = [0u8; 12];
+            assert_eq!(
+                pt3_tracker_push_frame(std::ptr::null_mut(), px.as_ptr(), 2, 2, 6, &mut idx),
+                PT3_ERR_NULL
+            );
+            let mut pts = [Pt3Point {
+                x: 0.0,
+                y: 0.0,
+                visible: 0,
+                score: 0.0,
+                xyz: [0.0; 3],
+            }];
+            assert_eq!(
+                pt3_tracker_points(std::ptr::null(), 0, pts.as_mut_ptr(), 1),
+                PT3_ERR_NULL
+            );
+            assert_eq!(pt3_tracker_num_frames(std::ptr::null()), 0);
+            pt3_tracker_free(std::ptr::null_mut());
+            pt3_model_free(std::ptr::null_mut());
+            let (mut buf, mut w, mut h) = (std::ptr::null_mut(), 0u32, 0u32);
+            let img = CString::new("/nonexistent.jpg").unwrap();
+            assert_eq!(
+                pt3_image_read(img.as_ptr(), &mut buf, &mut w, &mut h),
+                PT3_ERR_IO
+            );
+            assert!(buf.is_null());
+            assert_eq!(
+                pt3_image_read(std::ptr::null(), &mut buf, &mut w, &mut h),
+                PT3_ERR_NULL
+            );
+        }
+    }
+
+    #[test]
+    fn panics_become_a_status() {
+        let s = guard(|| panic!("boom"));
+        assert_eq!(s, PT3_ERR_PANIC);
+        assert!(last().contains("boom"));
+        assert_eq!(guard(|| Ok(())), PT3_OK);
+    }
+}
