@@ -1,13 +1,19 @@
 #!/usr/bin/env bash
 # The project's test command (README "Tests"). Installs the small Python environment the
-# interop tests need (numpy: they check that numpy reads the files we write), then runs the
-# whole Rust suite. Needs no torch and no network beyond PyPI on the first run.
+# interop tests need (numpy: they check that numpy reads the files we write), runs the whole
+# Rust suite (the C library's tests build and run its C example with the system `cc`), then
+# builds and installs the Python package (maturin, from PyPI) and runs its pytest suite.
+# Needs no torch and no network beyond PyPI and crates.io on the first run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=.venv-test
-if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c "import numpy" 2>/dev/null; then
+if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c "import numpy, PIL, pytest, distributed" 2>/dev/null; then
   python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/requirements.txt
+  "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/requirements.txt \
+    -r python/requirements-test.txt
 fi
 export POINTST3R_TEST_PYTHON="$PWD/$venv/bin/python"
 cargo test --workspace --all-targets "$@"
+# The Python package, installed as a user would (`pip install ./python`: a release build).
+"$venv/bin/pip" install --quiet --disable-pip-version-check ./python
+POINTST3R_CLI="$PWD/target/debug/pointst3r" "$venv/bin/python" -m pytest -q python/tests

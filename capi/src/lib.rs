@@ -18,7 +18,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use pointst3r::runtime::{bundle, Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::runtime::{bundle, Bundle, FrameView, Network, PointTracker, Query, TrackerOptions};
 use pointst3r::Error;
 
 /// A status code: 0 is success, anything else an error whose message [`pt3_last_error`] gives.
@@ -50,7 +50,7 @@ pub struct Pt3Model {
 pub struct Pt3Tracker {
     tracker: PointTracker,
     size: (u32, u32),
-    /// Frame buffer reused for every push (the library takes packed RGB rows).
+    /// Frame buffer reused for pushes whose rows are padded (packed rows are read in place).
     scratch: Option<image::RgbImage>,
 }
 
@@ -327,13 +327,20 @@ pub unsafe extern "C" fn pt3_tracker_push_frame(
         // SAFETY: non-null; the caller provides `(height - 1) * stride + 3 * width` readable
         // bytes (the header's contract); the length is checked for overflow above.
         let src = unsafe { std::slice::from_raw_parts(rgb, total) };
-        let img = t
-            .scratch
-            .get_or_insert_with(|| image::RgbImage::new(width, height));
-        for (y, dst) in img.chunks_exact_mut(row).enumerate() {
-            dst.copy_from_slice(&src[y * stride..y * stride + row]);
-        }
-        let idx = t.tracker.push_frame(img)?;
+        let idx = if stride == row {
+            // Packed rows: tracked in place, no copy.
+            let view = FrameView::from_raw(width, height, src)
+                .ok_or_else(|| invalid("the frame buffer is smaller than width * height * 3"))?;
+            t.tracker.push_frame(&view)?
+        } else {
+            let img = t
+                .scratch
+                .get_or_insert_with(|| image::RgbImage::new(width, height));
+            for (y, dst) in img.chunks_exact_mut(row).enumerate() {
+                dst.copy_from_slice(&src[y * stride..y * stride + row]);
+            }
+            t.tracker.push_frame(&*img)?
+        };
         if !frame_index.is_null() {
             // SAFETY: checked non-null; a writable size_t (the header's contract).
             unsafe { *frame_index = idx };

@@ -282,6 +282,7 @@ pub fn gemm_packed(ap: &[u8], m: usize, w: &PackedI8, scales: &[f32], y: &mut [f
         }
         return;
     }
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
     let run_simd = w.isa.available();
     for (b, ap) in ap.chunks_exact(kq * mr * 4).enumerate() {
         let r0 = b * mr;

@@ -14,7 +14,9 @@ pub mod tracker;
 pub mod verified;
 
 pub use bundle::Bundle;
-pub use net::{LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens};
+pub use net::{
+    Frame, FrameView, LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens,
+};
 pub use tracker::{
     ModelTracker, PixelConvention, PointTracker, Query, TrackPoint, TrackerOptions, Tracks,
 };

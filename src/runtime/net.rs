@@ -1,14 +1,21 @@
 //! The network under tract: the encoder graph (once per frame) and the decoder graph (once per
 //! query-frame / target-frame pair), optimised for the bundle's fixed input size, built once.
 
+use std::ops::Deref;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use image::RgbImage;
 use tract_onnx::prelude::*;
 
 use super::bundle::Bundle;
 use crate::error::{Error, Result};
+
+/// An RGB8 frame over any byte container: an owned [`image::RgbImage`], or a borrowed
+/// [`FrameView`] of someone else's memory (a numpy array, a C caller's buffer).
+pub type Frame<C> = image::ImageBuffer<image::Rgb<u8>, C>;
+
+/// A borrowed RGB8 frame (packed rows of `3 * width` bytes), tracked without a copy.
+pub type FrameView<'a> = Frame<&'a [u8]>;
 
 type Plan = Arc<TypedSimplePlan>;
 
@@ -381,14 +388,14 @@ impl Network {
 
     /// Resizes (Pillow's LANCZOS, byte-exact, aspect ratio not kept, as PointSt3R's
     /// evaluation) and normalises a frame into `[1, 3, H, W]`.
-    pub fn preprocess(&self, frame: &RgbImage) -> Tensor {
+    pub fn preprocess<C: Deref<Target = [u8]>>(&self, frame: &Frame<C>) -> Tensor {
         let (w, h) = (self.width as usize, self.height as usize);
         let resized;
-        let img = if frame.dimensions() == (self.width, self.height) {
-            frame
+        let img: &[u8] = if frame.dimensions() == (self.width, self.height) {
+            &frame.as_raw()[..w * h * 3]
         } else {
             resized = super::resize::resize_lanczos_pil(frame, self.width, self.height);
-            &resized
+            resized.as_raw()
         };
         let mut input = vec![0f32; 3 * h * w];
         let (planes, rest) = input.split_at_mut(2 * h * w);
@@ -396,22 +403,26 @@ impl Network {
         let b = rest;
         let k: [f32; 3] = std::array::from_fn(|c| 1.0 / (255.0 * self.std[c]));
         let o: [f32; 3] = std::array::from_fn(|c| self.mean[c] / self.std[c]);
-        for (i, p) in img.pixels().enumerate() {
-            r[i] = f32::from(p.0[0]) * k[0] - o[0];
-            g[i] = f32::from(p.0[1]) * k[1] - o[1];
-            b[i] = f32::from(p.0[2]) * k[2] - o[2];
+        for (i, p) in img.chunks_exact(3).enumerate() {
+            r[i] = f32::from(p[0]) * k[0] - o[0];
+            g[i] = f32::from(p[1]) * k[1] - o[1];
+            b[i] = f32::from(p[2]) * k[2] - o[2];
         }
         Tensor::from_shape(&[1, 3, h, w], &input).expect("shape matches")
     }
 
     /// Preprocesses a frame and runs the encoder (a one-off run state; see
     /// [`Network::encode_in`]).
-    pub fn encode(&self, frame: &RgbImage) -> Result<Tokens> {
+    pub fn encode<C: Deref<Target = [u8]>>(&self, frame: &Frame<C>) -> Result<Tokens> {
         self.encode_in(&mut self.session()?, frame)
     }
 
     /// Preprocesses a frame and runs the encoder in `session`.
-    pub fn encode_in(&self, session: &mut Session, frame: &RgbImage) -> Result<Tokens> {
+    pub fn encode_in<C: Deref<Target = [u8]>>(
+        &self,
+        session: &mut Session,
+        frame: &Frame<C>,
+    ) -> Result<Tokens> {
         let tensor = self.preprocess(frame);
         let mut out = session
             .encoder

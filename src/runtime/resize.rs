@@ -80,17 +80,21 @@ fn clip8(v: i32) -> u8 {
 }
 
 /// Resizes `img` to `w` x `h` as Pillow's `img.resize((w, h), Image.LANCZOS)`.
-pub fn resize_lanczos_pil(img: &RgbImage, w: u32, h: u32) -> RgbImage {
+pub fn resize_lanczos_pil<C: std::ops::Deref<Target = [u8]>>(
+    img: &image::ImageBuffer<image::Rgb<u8>, C>,
+    w: u32,
+    h: u32,
+) -> RgbImage {
     let (iw, ih) = (img.width() as usize, img.height() as usize);
     let (ow, oh) = (w as usize, h as usize);
+    let src: &[u8] = img.as_raw();
     if (iw, ih) == (ow, oh) || ow == 0 || oh == 0 || iw == 0 || ih == 0 {
         return if (iw, ih) == (ow, oh) {
-            img.clone()
+            RgbImage::from_raw(w, h, src[..iw * ih * 3].to_vec()).expect("sized as the input")
         } else {
             RgbImage::new(w, h)
         };
     }
-    let src = img.as_raw();
     let half = 1i32 << (PRECISION_BITS - 1);
     // Horizontal pass (only when the width changes), over the rows the vertical pass reads.
     let cv = coeffs(ih, oh);

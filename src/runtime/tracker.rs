@@ -42,10 +42,11 @@
 
 use std::sync::Arc;
 
-use image::RgbImage;
 use ndarray::{Array2, Array3};
 
-use super::net::{LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens};
+use std::ops::Deref;
+
+use super::net::{Frame, LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens};
 use crate::data::Video;
 use crate::error::{Error, Result};
 use crate::eval::{Prediction, Tracker};
@@ -484,7 +485,7 @@ impl PointTracker {
         qf.iter().filter(|&&t| t < frames).count() * frames.saturating_sub(1)
     }
 
-    fn check_frame(&self, frame: &RgbImage) -> Result<()> {
+    fn check_frame<C: Deref<Target = [u8]>>(&self, frame: &Frame<C>) -> Result<()> {
         if frame.dimensions() != self.frame_size {
             return Err(Error::Invalid(format!(
                 "frame {} is {}x{}, the tracker was set up for {}x{} frames",
@@ -500,13 +501,20 @@ impl PointTracker {
 
     /// Adds frame `t = num_frames()` and tracks into it; returns `t`. When `t` is some queries'
     /// query frame, those are also tracked back through frames `0..t`.
-    pub fn push_frame(&mut self, frame: &RgbImage) -> Result<usize> {
+    pub fn push_frame<C: Deref<Target = [u8]> + Sync>(
+        &mut self,
+        frame: &Frame<C>,
+    ) -> Result<usize> {
         self.push_frames(std::slice::from_ref(frame))?;
         Ok(self.tokens.len() - 1)
     }
 
-    /// Adds several frames at once (encoded in parallel) and tracks into them.
-    pub fn push_frames(&mut self, frames: &[RgbImage]) -> Result<()> {
+    /// Adds several frames at once (encoded in parallel) and tracks into them. Frames may be
+    /// owned ([`image::RgbImage`]) or borrowed ([`FrameView`](super::net::FrameView)).
+    pub fn push_frames<C: Deref<Target = [u8]> + Sync>(
+        &mut self,
+        frames: &[Frame<C>],
+    ) -> Result<()> {
         for f in frames {
             self.check_frame(f)?;
         }
@@ -780,6 +788,11 @@ impl ModelTracker {
         &self.net
     }
 
+    /// The network, shared (for a [`PointTracker`] of one's own on the same weights).
+    pub fn network_arc(&self) -> Arc<Network> {
+        self.net.clone()
+    }
+
     /// The options every video is tracked with.
     pub fn options(&self) -> &TrackerOptions {
         &self.opts
@@ -806,7 +819,11 @@ impl ModelTracker {
     }
 
     /// Tracks `queries` through `frames` (all of one size).
-    pub fn track(&self, frames: &[RgbImage], queries: &[Query]) -> Result<Tracks> {
+    pub fn track<C: Deref<Target = [u8]> + Sync>(
+        &self,
+        frames: &[Frame<C>],
+        queries: &[Query],
+    ) -> Result<Tracks> {
         let size = frames
             .first()
             .map(|f| f.dimensions())

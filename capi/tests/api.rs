@@ -1,0 +1,197 @@
+//! The C API from Rust: padded rows track like packed ones, and every bad argument is a status
+//! and a message, never a crash.
+
+use std::ffi::{CStr, CString};
+use std::path::Path;
+use std::ptr::{null, null_mut};
+
+use pointst3r_c::*;
+
+fn last() -> String {
+    // SAFETY: pt3_last_error returns a valid NUL-terminated string.
+    unsafe { CStr::from_ptr(pt3_last_error()) }
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn frame(t: usize) -> (Vec<u8>, u32, u32) {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../assets/clip/{t:05}.jpg"));
+    let c = CString::new(p.to_str().unwrap()).unwrap();
+    let (mut buf, mut w, mut h) = (null_mut(), 0u32, 0u32);
+    // SAFETY: valid out-pointers; the buffer is copied then freed with its dimensions.
+    unsafe {
+        assert_eq!(
+            pt3_image_read(c.as_ptr(), &mut buf, &mut w, &mut h),
+            PT3_OK,
+            "{}",
+            last()
+        );
+        let v = std::slice::from_raw_parts(buf, (w * h * 3) as usize).to_vec();
+        pt3_image_free(buf, w, h);
+        (v, w, h)
+    }
+}
+
+const NAN_POINT: Pt3Point = Pt3Point {
+    x: f32::NAN,
+    y: f32::NAN,
+    visible: -1,
+    score: f32::NAN,
+    xyz: [f32::NAN; 3],
+};
+
+#[test]
+fn padded_rows_equal_packed_rows_and_bad_calls_are_refused() {
+    let frames: Vec<_> = (0..3).map(frame).collect();
+    let (w, h) = (frames[0].1, frames[0].2);
+    assert_eq!((w, h), (512, 384));
+    // SAFETY: every pointer below is valid for what the header says each call reads/writes.
+    unsafe {
+        let mut model = null_mut();
+        assert_eq!(
+            pt3_model_open(null(), null(), 0, &mut model),
+            PT3_OK,
+            "{}",
+            last()
+        );
+        let (mut iw, mut ih) = (0, 0);
+        assert_eq!(pt3_model_input_size(model, &mut iw, &mut ih), PT3_OK);
+        assert_eq!((iw, ih), (256, 192));
+        // Query 1 starts in frame 1: frame 0's point for it is filled in when frame 1 arrives.
+        let q = [0.0f32, 489.6, 93.1, 1.0, 355.7, 344.7];
+        let (mut packed, mut padded) = (null_mut(), null_mut());
+        assert_eq!(
+            pt3_tracker_new(model, w, h, q.as_ptr(), 2, 1, 0, &mut packed),
+            PT3_OK
+        );
+        assert_eq!(
+            pt3_tracker_new(model, w, h, q.as_ptr(), 2, 2, 0, &mut padded),
+            PT3_OK
+        );
+        // The model may be freed while trackers use it.
+        pt3_model_free(model);
+        let stride = w as usize * 3 + 7;
+        let mut pts = [NAN_POINT; 2];
+        for (t, (rgb, _, _)) in frames.iter().enumerate() {
+            let mut idx = usize::MAX;
+            assert_eq!(
+                pt3_tracker_push_frame(packed, rgb.as_ptr(), w, h, w as usize * 3, &mut idx),
+                PT3_OK,
+                "{}",
+                last()
+            );
+            assert_eq!(idx, t);
+            let mut buf = vec![0xAAu8; stride * h as usize];
+            for y in 0..h as usize {
+                buf[y * stride..y * stride + w as usize * 3]
+                    .copy_from_slice(&rgb[y * w as usize * 3..(y + 1) * w as usize * 3]);
+            }
+            assert_eq!(
+                pt3_tracker_push_frame(padded, buf.as_ptr(), w, h, stride, null_mut()),
+                PT3_OK
+            );
+            assert_eq!(
+                pt3_tracker_points(packed, PT3_LATEST, pts.as_mut_ptr(), 2),
+                PT3_OK
+            );
+            if t == 0 {
+                assert_eq!((pts[0].x, pts[0].y, pts[0].visible), (489.6, 93.1, 1));
+                assert!(pts[1].x.is_nan(), "query 1's frame has not arrived");
+            }
+        }
+        assert_eq!(pt3_tracker_num_frames(packed), 3);
+        assert_eq!(pt3_tracker_num_queries(packed), 2);
+        let (mut a, mut b) = ([NAN_POINT; 2], [NAN_POINT; 2]);
+        for t in 0..3 {
+            assert_eq!(pt3_tracker_points(packed, t, a.as_mut_ptr(), 2), PT3_OK);
+            assert_eq!(pt3_tracker_points(padded, t, b.as_mut_ptr(), 2), PT3_OK);
+            for (p, r) in a.iter().zip(&b) {
+                assert!(!p.x.is_nan(), "frame {t} has every point after frame 1");
+                assert_eq!(
+                    (p.x, p.y, p.visible, p.score),
+                    (r.x, r.y, r.visible, r.score)
+                );
+            }
+        }
+        // Tracked back: query 1 in frame 0 was computed, and it is not the query point.
+        assert_eq!(pt3_tracker_points(packed, 0, a.as_mut_ptr(), 2), PT3_OK);
+        assert!(a[1].score < 1.0);
+
+        // Bad calls: status, message, nothing written.
+        let rgb = &frames[0].0;
+        assert_eq!(
+            pt3_tracker_push_frame(packed, rgb.as_ptr(), w - 1, h, w as usize * 3, null_mut()),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("created for 512x384"), "{}", last());
+        assert_eq!(
+            pt3_tracker_push_frame(packed, rgb.as_ptr(), w, h, 10, null_mut()),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("stride 10"), "{}", last());
+        assert_eq!(
+            pt3_tracker_push_frame(packed, null(), w, h, w as usize * 3, null_mut()),
+            PT3_ERR_NULL
+        );
+        let mut one = [NAN_POINT; 1];
+        assert_eq!(
+            pt3_tracker_points(packed, 0, one.as_mut_ptr(), 1),
+            PT3_ERR_BUFFER
+        );
+        assert!(one[0].x.is_nan());
+        assert_eq!(
+            pt3_tracker_points(packed, 3, a.as_mut_ptr(), 2),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("frame 3 has not been pushed"), "{}", last());
+        assert_eq!(pt3_tracker_points(packed, 0, null_mut(), 2), PT3_ERR_NULL);
+        pt3_tracker_free(packed);
+        pt3_tracker_free(padded);
+
+        // Queries: outside the frame, not finite, fractional frame index, none.
+        let mut model = null_mut();
+        assert_eq!(
+            pt3_model_open(null(), c"int8".as_ptr(), 0, &mut model),
+            PT3_OK
+        );
+        let mut t = null_mut();
+        for (q, msg) in [
+            ([0.0f32, 600.0, 10.0], "outside the 512x384 frame"),
+            ([0.0, f32::NAN, 10.0], "not finite"),
+            ([0.5, 1.0, 1.0], "not a whole number"),
+            ([-1.0, 1.0, 1.0], "not a whole number"),
+        ] {
+            assert_eq!(
+                pt3_tracker_new(model, w, h, q.as_ptr(), 1, 0, 0, &mut t),
+                PT3_ERR_INVALID
+            );
+            assert!(last().contains(msg), "{msg}: {}", last());
+            assert!(t.is_null());
+        }
+        assert_eq!(
+            pt3_tracker_new(model, w, h, q.as_ptr(), 0, 0, 0, &mut t),
+            PT3_ERR_INVALID
+        );
+        assert_eq!(
+            pt3_tracker_new(model, 0, h, q.as_ptr(), 1, 0, 0, &mut t),
+            PT3_ERR_INVALID
+        );
+        // 3D needs a model opened with 3D.
+        assert_eq!(
+            pt3_tracker_new(model, w, h, q.as_ptr(), 1, 0, 1, &mut t),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("pointmap"), "{}", last());
+        pt3_model_free(model);
+        // A corrupt bundle: named, a format error.
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("model.json"), "{not json").unwrap();
+        let p = CString::new(dir.path().to_str().unwrap()).unwrap();
+        assert_eq!(
+            pt3_model_open(p.as_ptr(), null(), 0, &mut model),
+            PT3_ERR_FORMAT
+        );
+        assert!(last().contains("model.json"), "{}", last());
+        assert!(model.is_null());
+    }
+}

@@ -1,0 +1,158 @@
+"""The Python package: tracks equal the CLI's, streaming equals batch, bad input raises."""
+
+import shutil
+import threading
+
+import numpy as np
+import pytest
+
+import pointst3r
+
+from conftest import CLIP, ROOT, run_cli
+
+
+def test_default_model_is_found():
+    d = pointst3r.default_model()
+    assert (ROOT / "models" / "pointst3r-small").samefile(d)
+    assert pointst3r.default_model("int8").endswith("pointst3r-small-int8")
+
+
+def test_tracks_equal_the_cli(tmp_path, tracker, clip_frames, clip_queries):
+    video, names = clip_frames
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for n in names:
+        shutil.copy(CLIP / n, frames / n)
+    out = tmp_path / "cli.npz"
+    run_cli("track", "--threads", "2", "--frames", frames, "--queries", CLIP / "queries.csv",
+            "--out", out)
+    cli = np.load(out)
+    tracks, visible, scores = tracker.track(video, clip_queries)
+    assert tracks.dtype == np.float32 and tracks.shape == (12, 6, 2)
+    assert visible.dtype == np.bool_ and visible.shape == (12, 6)
+    assert scores.dtype == np.float32 and scores.shape == (12, 6)
+    np.testing.assert_array_equal(tracks, cli["tracks"])
+    np.testing.assert_array_equal(visible, cli["visible"])
+    np.testing.assert_array_equal(scores, cli["scores"])
+    # The points move (a tracker that did nothing would fail here).
+    assert np.abs(tracks[:, 5] - tracks[:, 0]).max() > 5
+
+
+def test_streaming_equals_batch(tracker, clip_frames, clip_queries):
+    video, _ = clip_frames
+    # Two queries start later: they are tracked back when their frame arrives.
+    q = clip_queries.copy()
+    q[3, 0] = 2
+    q[7, 0] = 5
+    batch = tracker.track(video, q)
+    tracker.start(q)
+    for t, frame in enumerate(video):
+        xy, vis, sc = tracker.push_frame(frame)
+        assert xy.shape == (12, 2) and vis.shape == (12,) and sc.shape == (12,)
+        started = q[:, 0] <= t
+        np.testing.assert_array_equal(xy[started], batch[0][started, t])
+        np.testing.assert_array_equal(vis[started], batch[1][started, t])
+        assert np.isnan(xy[~started]).all()
+        assert tracker.num_frames == t + 1
+    for a, b in zip(tracker.result(), batch):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_non_contiguous_and_integer_inputs(tracker, clip_frames, clip_queries):
+    video, _ = clip_frames
+    ref = tracker.track(video[:3], clip_queries)
+    # A strided view of a bigger array (one copy inside), integer queries.
+    padded = np.zeros((3, 384, 512, 4), dtype=np.uint8)
+    padded[..., :3] = video[:3]
+    got = tracker.track(padded[..., :3], clip_queries)
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(a, b)
+    tracks, _, _ = tracker.track(video[:2], np.array([[0, 100, 50]]))
+    assert tracks[0, 0].tolist() == [100.0, 50.0]
+
+
+def test_tapnet_query_points(tracker, clip_frames, clip_queries):
+    video, _ = clip_frames
+    t, h, w = video.shape[:3]
+    qp = np.stack([clip_queries[:, 0], clip_queries[:, 2] / h, clip_queries[:, 1] / w], axis=1)
+    tracks, occluded = tracker.track_tapnet(video[:3], qp)
+    ref, visible, _ = tracker.track(video[:3], pointst3r.queries_from_tapnet(qp, h, w))
+    np.testing.assert_allclose(tracks * [w, h], ref, rtol=1e-6)
+    np.testing.assert_array_equal(occluded, ~visible)
+
+
+def test_gil_is_released(tracker, clip_frames, clip_queries):
+    video, _ = clip_frames
+    done = threading.Event()
+    result = {}
+
+    def work():
+        result["tracks"] = tracker.track(video[:4], clip_queries)
+        done.set()
+
+    th = threading.Thread(target=work)
+    th.start()
+    spins = 0
+    while not done.is_set():
+        spins += 1
+    th.join()
+    # With the GIL held through tracking this loop could not run until it ended.
+    assert spins > 10_000, spins
+    assert result["tracks"][0].shape == (12, 4, 2)
+
+
+def test_bad_input_raises(tmp_path, tracker, clip_frames, clip_queries):
+    video, _ = clip_frames
+    q = clip_queries[:2]
+    with pytest.raises(ValueError, match="dtype float32"):
+        tracker.track(video.astype(np.float32), q)
+    with pytest.raises(ValueError, match=r"shape \(6, 384, 512\)"):
+        tracker.track(video[..., 0], q)
+    with pytest.raises(ValueError, match=r"\[T, H, W, 3\]"):
+        tracker.track(video[..., :2], q)
+    with pytest.raises(ValueError, match="no pixels"):
+        tracker.track(video[:0], q)
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        tracker.track(video, q[:, :2])
+    with pytest.raises(ValueError, match="dtype"):
+        tracker.track(video, np.array([["a", "b", "c"]]))
+    with pytest.raises(ValueError, match="no rows"):
+        tracker.track(video, np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="outside the 512x384 frame"):
+        tracker.track(video, [[0, 600.0, 10.0]])
+    with pytest.raises(ValueError, match="outside"):
+        tracker.track(video, [[0, -1.0, 10.0]])
+    with pytest.raises(ValueError, match="not finite"):
+        tracker.track(video, [[0, np.nan, 10.0]])
+    with pytest.raises(ValueError, match="the video has 6 frames"):
+        tracker.track(video, [[6, 10.0, 10.0]])
+    with pytest.raises(ValueError, match="not a whole number"):
+        tracker.track(video, [[0.5, 10.0, 10.0]])
+    with pytest.raises(ValueError, match="not a whole number"):
+        tracker.track(video, [[-1, 10.0, 10.0]])
+    # Streaming.
+    fresh = pointst3r.Tracker(precision="int8", threads=1)
+    with pytest.raises(RuntimeError, match="start"):
+        fresh.push_frame(video[0])
+    fresh.start(q)
+    fresh.push_frame(video[0])
+    with pytest.raises(ValueError, match="512x384"):
+        fresh.push_frame(video[0, :100])
+    with pytest.raises(ValueError, match="dtype"):
+        fresh.push_frame(video[0].astype(np.int16))
+    # Models.
+    with pytest.raises(FileNotFoundError, match="nonexistent"):
+        pointst3r.Tracker(model=tmp_path / "nonexistent")
+    with pytest.raises(ValueError, match="precision"):
+        pointst3r.Tracker(precision="fp64")
+    with pytest.raises(ValueError, match="threads"):
+        pointst3r.Tracker(threads=0)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "model.json").write_text("{not json")
+    with pytest.raises(ValueError, match="model.json"):
+        pointst3r.Tracker(model=bad)
+    # 3D needs nothing extra from the caller; it returns a fourth array.
+    t3 = pointst3r.Tracker(three_d=True, threads=2)
+    tracks, visible, scores, xyz = t3.track(video[:2], q)
+    assert xyz.shape == (2, 2, 3) and np.isfinite(xyz[:, 1]).all()
