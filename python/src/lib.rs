@@ -353,7 +353,7 @@ fn tapvid_metrics(
     serde_json::to_string(&m).map_err(|e| PyRuntimeError::new_err(e.to_string()))
 }
 
-fn open_dataset(path: &PathBuf, format: &str) -> PyResult<Box<dyn data::Dataset>> {
+fn open_dataset(path: &std::path::Path, format: &str) -> PyResult<Box<dyn data::Dataset>> {
     let f = Format::from_str(format, true).map_err(|_| {
         PyValueError::new_err(format!(
             "format `{format}`: give auto, tapvid-pickle, kinetics, egopoints, pointodyssey, \

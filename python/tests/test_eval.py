@@ -56,6 +56,12 @@ def test_shards_merge_to_the_whole(tmp_path):
     import json
 
     assert json.loads(j.read_text())["mean"] == whole["mean"]
+    # A shard written by the CLI (`eval --shard`, as the Slurm script runs it) merges with one
+    # written from Python.
+    cli_shard = tmp_path / "cli-shard-1.npz"
+    run_cli("eval", "--dataset", DAVIS, "--shard", "1/2", "--threads", "1",
+            "--write-predictions", cli_shard)
+    assert pointst3r.score(DAVIS, [files[0], cli_shard])["mean"] == whole["mean"]
     with pytest.raises(ValueError, match="missing: `car`"):
         pointst3r.score(DAVIS, files[:1])
     with pytest.raises(ValueError, match="more than one file"):

@@ -517,7 +517,7 @@ mod tests {
         let net = Network::load(&bundle).unwrap();
         let frame = |seed: u32| {
             let (w, h) = net.input_size();
-            RgbImage::from_fn(w, h, |x, y| {
+            image::RgbImage::from_fn(w, h, |x, y| {
                 let v = (x * 7 + y * 13 + seed * 31) % 251;
                 image::Rgb([v as u8, (v * 3 % 256) as u8, (255 - v) as u8])
             })
