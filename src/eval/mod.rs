@@ -339,13 +339,23 @@ impl PredictionsFile {
 /// One of `n` slices of a dataset's videos: videos `k`, `k + n`, `k + 2n`, ... (`0 <= k < n`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Shard {
-    pub k: usize,
-    pub n: usize,
+    k: usize,
+    n: usize,
 }
 
 impl Shard {
     /// Every video.
     pub const ALL: Shard = Shard { k: 0, n: 1 };
+
+    /// This shard's number, from 0.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// The number of shards.
+    pub fn n(&self) -> usize {
+        self.n
+    }
 
     /// A shard, checked (`n >= 1`, `k < n`).
     pub fn new(k: usize, n: usize) -> Result<Self> {
