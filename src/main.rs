@@ -524,16 +524,11 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     let shard = a.shard.unwrap_or(eval::Shard::ALL);
     let mut tracker: Box<dyn Tracker> = match (&a.tracker, a.predictions.is_empty()) {
         (None, true) => Box::new(eval_model_tracker(&a, &mp)?),
-        (_, false) => {
-            let merged = MergedPredictions::open(&a.predictions)?;
-            let names: Vec<&str> = shard
-                .videos(ds.len())
-                .into_iter()
-                .map(|i| ds.name(i))
-                .collect();
-            merged.check_covers(&names)?;
-            Box::new(merged)
-        }
+        (_, false) => Box::new(MergedPredictions::open_covering(
+            &a.predictions,
+            ds.as_ref(),
+            shard,
+        )?),
         (Some(t), true) if t == "static" => Box::new(StaticTracker),
         _ => bail!("give --tracker static or --predictions FILE"),
     };

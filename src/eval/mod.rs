@@ -261,6 +261,19 @@ impl MergedPredictions {
         Ok(MergedPredictions { files, owner })
     }
 
+    /// [`MergedPredictions::open`], then [`MergedPredictions::check_covers`] with the videos of
+    /// `shard` of `dataset`.
+    pub fn open_covering(paths: &[PathBuf], dataset: &dyn Dataset, shard: Shard) -> Result<Self> {
+        let merged = Self::open(paths)?;
+        let names: Vec<&str> = shard
+            .videos(dataset.len())
+            .into_iter()
+            .map(|i| dataset.name(i))
+            .collect();
+        merged.check_covers(&names)?;
+        Ok(merged)
+    }
+
     /// Videos with predictions, by name.
     pub fn videos(&self) -> impl Iterator<Item = &str> {
         self.owner.keys().map(String::as_str)
@@ -640,13 +653,7 @@ pub fn score_predictions(
     shard: Shard,
     progress: &mut dyn FnMut(&str),
 ) -> Result<Report> {
-    let mut merged = MergedPredictions::open(paths)?;
-    let names: Vec<&str> = shard
-        .videos(dataset.len())
-        .into_iter()
-        .map(|i| dataset.name(i))
-        .collect();
-    merged.check_covers(&names)?;
+    let mut merged = MergedPredictions::open_covering(paths, dataset, shard)?;
     evaluate_shard(dataset, &mut merged, mode, shard, None, progress)
 }
 
