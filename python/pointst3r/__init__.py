@@ -37,6 +37,7 @@ __all__ = [
     "evaluate",
     "score",
     "dataset_len",
+    "read_frames",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -179,6 +180,13 @@ class Tracker:
     def num_frames(self) -> int:
         """Frames pushed to the stream so far."""
         return self._t.num_frames()
+
+
+def read_frames(path: PathLike) -> np.ndarray:
+    """Every frame of a folder of JPEG/PNG images (file-name order) or of a video file (decoded
+    by an installed ffmpeg), as `pointst3r track` decodes them (JPEG byte-identical to
+    Pillow's decoder): uint8 [T, H, W, 3]."""
+    return _native.read_frames(os.fspath(path))
 
 
 def default_model(precision: str = "fp32") -> str:

@@ -15,6 +15,7 @@ use pyo3::prelude::*;
 
 use pointst3r::data::{self, Format};
 use pointst3r::eval::{self, PredictionWriter, Shard};
+use pointst3r::frames::FrameSource;
 use pointst3r::metrics::{self, QueryMode};
 use pointst3r::runtime::{
     bundle, Bundle, FrameView, ModelTracker, PointTracker, Query, TrackPoint, TrackerOptions,
@@ -447,6 +448,40 @@ fn dataset_len(dataset: PathBuf, format: &str) -> PyResult<usize> {
     Ok(open_dataset(&dataset, format)?.len())
 }
 
+/// Every frame of a folder of JPEG/PNG images (name order) or a video file (via ffmpeg), decoded
+/// as `pointst3r track` decodes them (JPEG byte-identical to Pillow): uint8 [T, H, W, 3].
+#[pyfunction]
+fn read_frames(py: Python<'_>, path: PathBuf) -> PyResult<Py<PyAny>> {
+    let (data, t, (w, h)) = py
+        .detach(|| -> pointst3r::Result<(Vec<u8>, usize, (u32, u32))> {
+            let src = FrameSource::open(&path)?;
+            let size = src.size();
+            let mut data = Vec::new();
+            let mut t = 0;
+            for f in src.frames()? {
+                let f = f?;
+                if f.dimensions() != size {
+                    return Err(pointst3r::Error::Invalid(format!(
+                        "{}: frame {t} is {}x{}, the first is {}x{}",
+                        path.display(),
+                        f.width(),
+                        f.height(),
+                        size.0,
+                        size.1
+                    )));
+                }
+                data.extend_from_slice(f.as_raw());
+                t += 1;
+            }
+            Ok((data, t, size))
+        })
+        .map_err(py_err)?;
+    Ok(PyArray1::from_vec(py, data)
+        .reshape([t, h as usize, w as usize, 3])?
+        .into_any()
+        .unbind())
+}
+
 /// The committed default model folder at `precision` (fp32, fp16, int8).
 #[pyfunction]
 #[pyo3(signature = (precision=None))]
@@ -462,6 +497,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(score, m)?)?;
     m.add_function(wrap_pyfunction!(dataset_len, m)?)?;
     m.add_function(wrap_pyfunction!(default_model, m)?)?;
+    m.add_function(wrap_pyfunction!(read_frames, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

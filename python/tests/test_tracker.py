@@ -38,6 +38,30 @@ def test_tracks_equal_the_cli(tmp_path, tracker, clip_frames, clip_queries):
     assert np.abs(tracks[:, 5] - tracks[:, 0]).max() > 5
 
 
+def test_read_frames_decodes_like_pillow(tmp_path, clip_frames):
+    video, names = clip_frames
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for n in names:
+        shutil.copy(CLIP / n, frames / n)
+    got = pointst3r.read_frames(frames)
+    assert got.dtype == np.uint8 and got.shape == video.shape
+    np.testing.assert_array_equal(got, video)
+    with pytest.raises(FileNotFoundError, match="nope"):
+        pointst3r.read_frames(tmp_path / "nope")
+
+
+def test_example_script_runs():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, str(ROOT / "python/examples/track_clip.py")],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "12 points through 32 frames of 512x384" in r.stdout
+    assert r.stdout.count("query ") == 12
+
+
 def test_streaming_equals_batch(tracker, clip_frames, clip_queries):
     video, _ = clip_frames
     # Two queries start later: they are tracked back when their frame arrives.
