@@ -3,7 +3,10 @@
 //! 100, RSS sampled every `--every` frames. Shows whether memory and throughput stay flat over
 //! hours of video. Not a test: it prints what it measured.
 //!
-//!   cargo run --release --example soak -- [--frames 10000] [--every 500] [--threads 2] [--model DIR]
+//!   cargo run --release --example soak -- [--frames 10000] [--every 500] [--threads 2]
+//!       [--history 1000] [--model DIR]
+//!
+//! `--history K`: frames of points the tracker keeps (`TrackerOptions::history`; 0 keeps all).
 //!
 //! Output: one row per sample (frames pushed, RSS, frames whose encoder tokens are kept,
 //! median ms per frame over the last interval), then the growth between the first sample after
@@ -42,6 +45,7 @@ fn main() -> anyhow::Result<()> {
     let frames: usize = arg(&args, "--frames", 10_000);
     let every: usize = arg(&args, "--every", 500).max(1);
     let threads: usize = arg(&args, "--threads", 2);
+    let history: usize = arg(&args, "--history", 1000);
     let model: String = arg(&args, "--model", "models/pointst3r-small".to_string());
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut clip = Vec::new();
@@ -70,16 +74,18 @@ fn main() -> anyhow::Result<()> {
     let opts = TrackerOptions {
         threads,
         frames_hint: frames,
+        history: (history > 0).then_some(history),
         ..TrackerOptions::default()
     };
     let mut tracker = PointTracker::new(net.into(), (w, h), &queries, opts)?;
     println!(
-        "soak: {frames} frames of {w}x{h} (assets/clip looped), {} queries, {threads} threads, {model}, CPU {}",
+        "soak: {frames} frames of {w}x{h} (assets/clip looped), {} queries, {threads} threads, history {}, {model}, CPU {}",
         queries.len(),
+        if history > 0 { history.to_string() } else { "all".into() },
         pointst3r::runtime::cpu::cpu_name()
     );
-    println!("| frames | RSS MiB | kept tokens | ms/frame (median of interval) |");
-    println!("|---|---|---|---|");
+    println!("| frames | RSS MiB | kept tokens | kept frames of points | ms/frame (median of interval) |");
+    println!("|---|---|---|---|---|");
     let mut times = Vec::with_capacity(every);
     let mut samples: Vec<(usize, f64, f64)> = Vec::new();
     let start = Instant::now();
@@ -92,14 +98,15 @@ fn main() -> anyhow::Result<()> {
             let ms = median(&mut times);
             times.clear();
             println!(
-                "| {} | {rss:.1} | {} | {ms:.1} |",
+                "| {} | {rss:.1} | {} | {} | {ms:.1} |",
                 t + 1,
-                tracker.kept_tokens()
+                tracker.kept_tokens(),
+                t + 1 - tracker.first_kept_frame()
             );
             samples.push((t + 1, rss, ms));
         }
     }
-    let p = tracker.frame(frames - 1)[0];
+    let p = tracker.frame(frames - 1).expect("the newest frame is kept")[0];
     anyhow::ensure!(!p.is_pending(), "the last frame was not tracked");
     // Growth from the first sample after the late query's frame to the last.
     if let (Some(a), Some(b)) = (samples.iter().find(|s| s.0 > 100), samples.last()) {

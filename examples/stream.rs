@@ -23,7 +23,7 @@ fn main() -> anyhow::Result<()> {
     for frame in source.frames()? {
         let start = std::time::Instant::now();
         let t = tracker.push_frame(&frame?)?;
-        let p = tracker.frame(t);
+        let p = tracker.frame(t).expect("the newest frame is kept");
         let visible = p.iter().filter(|p| p.visible).count();
         println!(
             "frame {t:3}: query 0 at ({:6.1}, {:6.1}) score {:.3}; {visible}/{} visible; {:.0} ms",

@@ -104,7 +104,7 @@ fn matching_a_target_frame_allocates_nothing() {
         assert_eq!(n, 0, "pair ({q}, {t}): matching made {n} heap allocations");
     }
     // The same points as the tracker's own run.
-    let again = tracker.frame(3)[0];
+    let again = tracker.frame(3).unwrap()[0];
     assert!(!again.is_pending());
 
     // tract's share, for the record.

@@ -154,7 +154,11 @@ fn streaming_equals_batch() {
                 // Queries whose frame has arrived have a point in every frame so far.
                 for (i, qi) in q.iter().enumerate() {
                     for s in 0..=k {
-                        assert_eq!(t.frame(s)[i].is_pending(), qi.t > k, "query {i} frame {s}");
+                        assert_eq!(
+                            t.frame(s).unwrap()[i].is_pending(),
+                            qi.t > k,
+                            "query {i} frame {s}"
+                        );
                     }
                 }
             }
@@ -179,6 +183,87 @@ fn streaming_equals_batch() {
             }
         }
     }
+}
+
+/// With a history of `k` frames the tracker keeps between `k` and `2k` frames of points once
+/// every query frame has arrived, and those it keeps are the ones it would have kept anyway.
+#[test]
+fn history_bounds_the_track_buffer() {
+    let bundle = Bundle::open(golden().join("tiny")).unwrap();
+    let net = Arc::new(
+        Network::load_with(
+            &bundle,
+            TrackerOptions {
+                three_d: true,
+                ..TrackerOptions::default()
+            }
+            .load_options(),
+        )
+        .unwrap(),
+    );
+    let (images, q, _) = golden_video();
+    let size = images[0].dimensions();
+    let last_query = q.iter().map(|q| q.t).max().unwrap();
+    let frames = 4 * images.len();
+    let opts = TrackerOptions {
+        threads: 1,
+        three_d: true,
+        ..TrackerOptions::default()
+    };
+    let mut all = PointTracker::new(net.clone(), size, &q, opts).unwrap();
+    let k = 3;
+    let mut windowed = PointTracker::new(
+        net.clone(),
+        size,
+        &q,
+        TrackerOptions {
+            history: Some(k),
+            ..opts
+        },
+    )
+    .unwrap();
+    let bits = |p: &pointst3r::runtime::TrackPoint| {
+        [p.x, p.y, p.score, p.xyz[0], p.xyz[1], p.xyz[2]].map(f32::to_bits)
+    };
+    for t in 0..frames {
+        let f = &images[t % images.len()];
+        assert_eq!(all.push_frame(f).unwrap(), t);
+        assert_eq!(windowed.push_frame(f).unwrap(), t);
+        let first = windowed.first_kept_frame();
+        if t <= last_query {
+            assert_eq!(first, 0, "frame {t}: dropped before the last query frame");
+        } else {
+            let kept = t + 1 - first;
+            assert!(kept >= k && kept <= 2 * k, "frame {t}: {kept} frames kept");
+        }
+        for s in 0..=t {
+            match windowed.frame(s) {
+                None => assert!(s < first),
+                Some(w) => {
+                    assert!(s >= first);
+                    // Points of frames older than the newest no longer change, so the kept
+                    // ones equal the unbounded tracker's.
+                    let a = all.frame(s).unwrap();
+                    for (i, (pa, pw)) in a.iter().zip(w).enumerate() {
+                        assert!(
+                            bits(pa) == bits(pw) && pa.visible == pw.visible,
+                            "frame {s} query {i}"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(windowed.frame(t + 1).is_none());
+    }
+    assert!(windowed.first_kept_frame() > 0);
+    let err = windowed.tracks().unwrap_err().to_string();
+    assert!(err.contains("dropped"), "{err}");
+    assert_eq!(all.tracks().unwrap().num_frames(), frames);
+    // Tokens: only the query frames' are kept once all have arrived.
+    let mut qf: Vec<usize> = q.iter().map(|q| q.t).collect();
+    qf.sort_unstable();
+    qf.dedup();
+    assert_eq!(windowed.kept_tokens(), qf.len());
 }
 
 #[test]

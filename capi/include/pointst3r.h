@@ -169,6 +169,14 @@ Pt3Status pt3_tracker_points(const struct Pt3Tracker *tracker,
                              size_t capacity);
 
 /**
+ * Keeps the points of only the last `frames` to `2 * frames` frames once every query frame
+ * has arrived, so that memory stays flat on an endless stream; older frames then read as
+ * [`PT3_ERR_INVALID`] in [`pt3_tracker_points`]. `frames == 0` keeps every frame (the
+ * default). Takes effect from the next pushed frame.
+ */
+Pt3Status pt3_tracker_set_history(struct Pt3Tracker *tracker, size_t frames);
+
+/**
  * Frames pushed so far (0 for a null tracker).
  */
 size_t pt3_tracker_num_frames(const struct Pt3Tracker *tracker);

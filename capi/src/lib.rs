@@ -377,6 +377,12 @@ pub unsafe extern "C" fn pt3_tracker_points(
                 "frame {f} has not been pushed ({frames} frames so far)"
             )));
         }
+        let points = t.tracker.frame(f).ok_or_else(|| {
+            invalid(format!(
+                "frame {f}'s points were dropped (history); frames {}.. are kept",
+                t.tracker.first_kept_frame()
+            ))
+        })?;
         let n = t.tracker.num_queries();
         if capacity < n {
             return Err(Fail(
@@ -389,7 +395,7 @@ pub unsafe extern "C" fn pt3_tracker_points(
         }
         // SAFETY: non-null with room for `capacity >= n` points (the header's contract).
         let dst = unsafe { std::slice::from_raw_parts_mut(out, n) };
-        for (d, p) in dst.iter_mut().zip(t.tracker.frame(f)) {
+        for (d, p) in dst.iter_mut().zip(points) {
             *d = Pt3Point {
                 x: p.x,
                 y: p.y,
@@ -398,6 +404,24 @@ pub unsafe extern "C" fn pt3_tracker_points(
                 xyz: p.xyz,
             };
         }
+        Ok(())
+    })
+}
+
+/// Keeps the points of only the last `frames` to `2 * frames` frames once every query frame
+/// has arrived, so that memory stays flat on an endless stream; older frames then read as
+/// [`PT3_ERR_INVALID`] in [`pt3_tracker_points`]. `frames == 0` keeps every frame (the
+/// default). Takes effect from the next pushed frame.
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_set_history(
+    tracker: *mut Pt3Tracker,
+    frames: usize,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null.
+        let t = unsafe { tracker.as_mut() }.ok_or_else(|| null("tracker"))?;
+        t.tracker
+            .set_history(if frames == 0 { None } else { Some(frames) });
         Ok(())
     })
 }

@@ -145,6 +145,28 @@ fn padded_rows_equal_packed_rows_and_bad_calls_are_refused() {
         );
         assert!(last().contains("frame 3 has not been pushed"), "{}", last());
         assert_eq!(pt3_tracker_points(packed, 0, null_mut(), 2), PT3_ERR_NULL);
+
+        // History: keep one frame (to two) of points; older frames are refused by name.
+        assert_eq!(pt3_tracker_set_history(null_mut(), 1), PT3_ERR_NULL);
+        assert_eq!(pt3_tracker_set_history(packed, 1), PT3_OK);
+        assert_eq!(
+            pt3_tracker_push_frame(packed, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
+            PT3_OK
+        );
+        assert_eq!(
+            pt3_tracker_points(packed, 0, a.as_mut_ptr(), 2),
+            PT3_ERR_INVALID
+        );
+        assert!(
+            last().contains("frame 0's points were dropped"),
+            "{}",
+            last()
+        );
+        assert_eq!(
+            pt3_tracker_points(packed, PT3_LATEST, a.as_mut_ptr(), 2),
+            PT3_OK
+        );
+        assert!(!a[0].x.is_nan() && !a[1].x.is_nan());
         pt3_tracker_free(packed);
         pt3_tracker_free(padded);
 

@@ -161,9 +161,11 @@ class Tracker:
         tracks = tracks / np.array([w, h], dtype=np.float32)
         return tracks.astype(np.float32), ~visible
 
-    def start(self, queries) -> None:
-        """Starts a stream for `queries` ([N, 3] of (t, x, y)); a stream in progress ends."""
-        self._t.start(_queries(queries))
+    def start(self, queries, history=None) -> None:
+        """Starts a stream for `queries` ([N, 3] of (t, x, y)); a stream in progress ends.
+        `history`: frames of points kept once every query frame has arrived (None: all, so
+        `result` can return them; a number keeps memory flat on endless streams)."""
+        self._t.start(_queries(queries), history)
 
     def push_frame(self, frame):
         """Pushes the stream's next frame (uint8 [H, W, 3], all of one size). Returns its points:
@@ -173,7 +175,8 @@ class Tracker:
         return self._t.push_frame(_frame(frame))
 
     def result(self):
-        """Every streamed frame's points so far, as `track` returns them."""
+        """Every streamed frame's points so far, as `track` returns them (ValueError when a
+        `history` dropped some)."""
         return self._t.result()
 
     @property

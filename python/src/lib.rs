@@ -148,6 +148,7 @@ fn frame_views(slice: &[u8], t: usize, h: usize, w: usize) -> Vec<FrameView<'_>>
 /// A started stream: queries, and the tracker once the first frame gave the frame size.
 struct Stream {
     queries: Vec<Query>,
+    history: Option<usize>,
     tracker: Option<PointTracker>,
 }
 
@@ -251,11 +252,14 @@ impl Tracker {
     }
 
     /// Streaming: starts a new stream of frames for `queries` (float32 [N, 3] of (t, x, y)),
-    /// replacing any stream in progress.
-    fn start(&self, queries: PyReadonlyArray2<f32>) -> PyResult<()> {
+    /// replacing any stream in progress; `history`: frames of points kept once every query
+    /// frame has arrived (None: all).
+    #[pyo3(signature = (queries, history=None))]
+    fn start(&self, queries: PyReadonlyArray2<f32>, history: Option<usize>) -> PyResult<()> {
         let q = self::queries(&queries, None)?;
         *self.stream.lock().map_err(|_| poisoned())? = Some(Stream {
             queries: q,
+            history,
             tracker: None,
         });
         Ok(())
@@ -276,7 +280,10 @@ impl Tracker {
             .as_mut()
             .ok_or_else(|| PyRuntimeError::new_err("no stream: call start(queries) first"))?;
         let net = self.model.network_arc();
-        let opts = *self.model.options();
+        let opts = TrackerOptions {
+            history: stream.history,
+            ..*self.model.options()
+        };
         let points = py
             .detach(|| -> pointst3r::Result<Vec<TrackPoint>> {
                 if stream.tracker.is_none() {
@@ -289,7 +296,7 @@ impl Tracker {
                 }
                 let tr = stream.tracker.as_mut().expect("just set");
                 let t = tr.push_frame(&view)?;
-                Ok(tr.frame(t).to_vec())
+                Ok(tr.frame(t).expect("the newest frame is kept").to_vec())
             })
             .map_err(py_err)?;
         let n = points.len();
@@ -305,10 +312,16 @@ impl Tracker {
             .ok_or_else(|| PyRuntimeError::new_err("no stream: call start(queries) first"))?;
         let three_d = self.model.options().three_d;
         match &stream.tracker {
+            Some(tr) if tr.first_kept_frame() > 0 => Err(PyValueError::new_err(format!(
+                "the points of frames 0..{} were dropped (start(..., history={})): \
+                 keep push_frame's results, or start without history",
+                tr.first_kept_frame(),
+                stream.history.unwrap_or(0)
+            ))),
             Some(tr) => Arrays::new(
                 tr.num_queries(),
                 tr.num_frames(),
-                |i, t| tr.frame(t)[i],
+                |i, t| tr.frame(t).expect("no frame dropped")[i],
                 three_d,
             )
             .into_py(py, false),

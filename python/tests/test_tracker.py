@@ -80,6 +80,15 @@ def test_streaming_equals_batch(tracker, clip_frames, clip_queries):
         assert tracker.num_frames == t + 1
     for a, b in zip(tracker.result(), batch):
         np.testing.assert_array_equal(a, b)
+    # A bounded history: the same points frame by frame; result() says frames were dropped.
+    tracker.start(q, history=2)
+    for t, frame in enumerate(video):
+        xy, vis, _ = tracker.push_frame(frame)
+        started = q[:, 0] <= t
+        np.testing.assert_array_equal(xy[started], batch[0][started, t])
+        np.testing.assert_array_equal(vis[started], batch[1][started, t])
+    with pytest.raises(ValueError, match="dropped"):
+        tracker.result()
 
 
 def test_non_contiguous_and_integer_inputs(tracker, clip_frames, clip_queries):

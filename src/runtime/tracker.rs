@@ -14,8 +14,11 @@
 //! into the new frame, and when a frame is some queries' query frame, tracks those queries
 //! back through the frames already seen (their tokens are kept for that: 196 KB per frame for
 //! the small model, 3 MB at full size). Once the last query frame has arrived only the query
-//! frames' tokens are kept, so memory stays flat however long the stream; what grows is the
-//! track buffer (one [`TrackPoint`], 28 bytes, per query and frame; `benches/soak` measures).
+//! frames' tokens are kept. The track buffer holds one [`TrackPoint`] (28 bytes) per query and
+//! frame: every frame's by default (so [`PointTracker::tracks`] can return them all), or, with
+//! [`TrackerOptions::history`] = `Some(k)`, once every query frame has arrived only the last
+//! `k` to `2k` frames' (read [`PointTracker::frame`] as frames arrive), so memory stays flat
+//! however long the stream (`examples/soak.rs` measures).
 //! Batch: [`PointTracker::push_frames`] encodes several frames at once, two (or
 //! [`TrackerOptions::threads`]) in flight.
 //!
@@ -34,7 +37,7 @@
 //! # let camera: Vec<image::RgbImage> = vec![];
 //! for frame in camera {
 //!     let t = tracker.push_frame(&frame)?;
-//!     let p = tracker.frame(t)[0];
+//!     let p = tracker.frame(t).expect("the newest frame is kept")[0];
 //!     println!("frame {t}: ({:.1}, {:.1}) visible {}", p.x, p.y, p.visible);
 //! }
 //! # Ok(()) }
@@ -103,6 +106,12 @@ pub struct TrackerOptions {
     pub threads: usize,
     /// Frames to reserve room for (streaming: avoids growing the track buffer).
     pub frames_hint: usize,
+    /// Frames of points kept for [`PointTracker::frame`] once every query frame has arrived:
+    /// `None` keeps every frame's (needed by [`PointTracker::tracks`]); `Some(k)` keeps at
+    /// least the last `max(k, 1)` and at most `2 max(k, 1)` frames' points, dropping older ones
+    /// a block at a time, so the track buffer stops growing. Until the last query frame has
+    /// arrived every frame is kept, since queries starting later are tracked back through them.
+    pub history: Option<usize>,
     /// How query and track coordinates map to the network's pixels.
     pub convention: PixelConvention,
 }
@@ -129,6 +138,7 @@ impl Default for TrackerOptions {
             refine: false,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             frames_hint: 0,
+            history: None,
             convention: PixelConvention::Raster,
         }
     }
@@ -333,10 +343,17 @@ pub struct PointTracker {
     frame_size: (u32, u32),
     n: usize,
     groups: Vec<Group>,
-    /// Per frame pushed, its encoder tokens while they may still be needed (module docs).
-    tokens: Vec<Option<Tokens>>,
-    /// `[frames, n]`, frame-major.
+    /// Frames pushed so far.
+    frames: usize,
+    /// `(frame, tokens)` of the frames whose encoder tokens may still be needed (module docs),
+    /// by frame.
+    tokens: Vec<(usize, Tokens)>,
+    /// `[frames - base, n]`, frame-major: the points of frames `base..frames`.
     points: Vec<TrackPoint>,
+    /// First frame whose points are kept (> 0 only with [`TrackerOptions::history`]).
+    base: usize,
+    /// Where a dropped query frame's own point (its 3D estimate) is written.
+    scratch: Vec<TrackPoint>,
     sessions: Vec<Session>,
     pm: PairMatcher,
     on_pair: Option<Box<dyn FnMut() + Send>>,
@@ -431,8 +448,15 @@ impl PointTracker {
             frame_size,
             n,
             groups,
-            tokens: Vec::with_capacity(opts.frames_hint),
-            points: Vec::with_capacity(opts.frames_hint * n),
+            frames: 0,
+            tokens: Vec::new(),
+            points: Vec::with_capacity(
+                opts.history
+                    .map_or(opts.frames_hint, |k| opts.frames_hint.min(2 * k.max(1)))
+                    * n,
+            ),
+            base: 0,
+            scratch: vec![TrackPoint::PENDING; n],
             sessions,
             pm,
             on_pair: None,
@@ -456,25 +480,48 @@ impl PointTracker {
 
     /// Frames pushed so far.
     pub fn num_frames(&self) -> usize {
-        self.tokens.len()
+        self.frames
     }
 
     /// Frame `t`'s encoder tokens, while they are kept: every frame's until the last query
     /// frame has arrived (queries starting later are tracked back through them), after that
     /// only the query frames'.
     pub fn tokens(&self, t: usize) -> Option<&Tokens> {
-        self.tokens.get(t).and_then(Option::as_ref)
+        Self::kept(&self.tokens, t)
+    }
+
+    fn kept(tokens: &[(usize, Tokens)], t: usize) -> Option<&Tokens> {
+        tokens
+            .binary_search_by_key(&t, |e| e.0)
+            .ok()
+            .map(|i| &tokens[i].1)
     }
 
     /// Frames whose tokens are kept (see [`PointTracker::tokens`]).
     pub fn kept_tokens(&self) -> usize {
-        self.tokens.iter().filter(|t| t.is_some()).count()
+        self.tokens.len()
     }
 
     /// Frame `t`'s points, one per query ([`TrackPoint::PENDING`] for queries whose query
-    /// frame has not arrived yet).
-    pub fn frame(&self, t: usize) -> &[TrackPoint] {
-        &self.points[t * self.n..(t + 1) * self.n]
+    /// frame has not arrived yet); `None` if `t` has not been pushed or its points were
+    /// dropped ([`TrackerOptions::history`]).
+    pub fn frame(&self, t: usize) -> Option<&[TrackPoint]> {
+        if t < self.base || t >= self.frames {
+            return None;
+        }
+        let r = t - self.base;
+        Some(&self.points[r * self.n..(r + 1) * self.n])
+    }
+
+    /// First frame whose points are kept: 0 unless [`TrackerOptions::history`] dropped some.
+    pub fn first_kept_frame(&self) -> usize {
+        self.base
+    }
+
+    /// Changes [`TrackerOptions::history`] from the next pushed frame on (frames already
+    /// dropped stay dropped).
+    pub fn set_history(&mut self, history: Option<usize>) {
+        self.opts.history = history;
     }
 
     /// Decoder runs needed to track `queries` through `frames` frames.
@@ -489,7 +536,7 @@ impl PointTracker {
         if frame.dimensions() != self.frame_size {
             return Err(Error::Invalid(format!(
                 "frame {} is {}x{}, the tracker was set up for {}x{} frames",
-                self.tokens.len(),
+                self.frames,
                 frame.width(),
                 frame.height(),
                 self.frame_size.0,
@@ -506,7 +553,7 @@ impl PointTracker {
         frame: &Frame<C>,
     ) -> Result<usize> {
         self.push_frames(std::slice::from_ref(frame))?;
-        Ok(self.tokens.len() - 1)
+        Ok(self.frames - 1)
     }
 
     /// Adds several frames at once (encoded in parallel) and tracks into them. Frames may be
@@ -518,16 +565,18 @@ impl PointTracker {
         for f in frames {
             self.check_frame(f)?;
         }
-        let first = self.tokens.len();
+        let first = self.frames;
         let net = &*self.net;
         for chunk in frames.chunks(self.sessions.len()) {
             let encoded = parallel(&mut self.sessions, chunk, |s, f| net.encode_in(s, f));
             for tok in encoded {
-                self.tokens.push(Some(tok?));
+                self.tokens.push((self.frames, tok?));
+                self.frames += 1;
             }
         }
-        let last = self.tokens.len();
-        self.points.resize(last * self.n, TrackPoint::PENDING);
+        let last = self.frames;
+        self.points
+            .resize((last - self.base) * self.n, TrackPoint::PENDING);
         // The work: old query frames into the new frames; new query frames into every frame.
         let mut work = Vec::new();
         for (g, group) in self.groups.iter().enumerate() {
@@ -540,7 +589,7 @@ impl PointTracker {
         for t in first..last {
             for group in self.groups.iter().filter(|g| g.frame == t) {
                 for (&i, &(x, y)) in group.rows.iter().zip(&group.orig) {
-                    self.points[t * self.n + i] = TrackPoint {
+                    self.points[(t - self.base) * self.n + i] = TrackPoint {
                         x,
                         y,
                         visible: true,
@@ -551,15 +600,18 @@ impl PointTracker {
             }
         }
         self.run_pairs(&work)?;
-        // Once every query frame has arrived, no pair will read another frame's tokens again.
+        // Once every query frame has arrived, no pair will read another frame's tokens again,
+        // nor write into a frame older than the newest.
         if self.groups.iter().all(|g| g.frame < last) {
-            let mut is_query = vec![false; last];
-            for g in &self.groups {
-                is_query[g.frame] = true;
-            }
-            for (t, tok) in self.tokens.iter_mut().enumerate() {
-                if !is_query[t] {
-                    *tok = None;
+            let groups = &self.groups;
+            self.tokens
+                .retain(|(t, _)| groups.binary_search_by_key(t, |g| g.frame).is_ok());
+            if let Some(k) = self.opts.history {
+                let k = k.max(1);
+                if last - self.base >= 2 * k {
+                    let drop = last - k - self.base;
+                    self.points.drain(..drop * self.n);
+                    self.base += drop;
                 }
             }
         }
@@ -569,14 +621,14 @@ impl PointTracker {
     fn run_pairs(&mut self, work: &[(usize, usize)]) -> Result<()> {
         let net = &*self.net;
         let three_d = self.opts.three_d;
-        let tokens = &self.tokens;
+        let tokens = &self.tokens[..];
         let qframes: Vec<usize> = self.groups.iter().map(|g| g.frame).collect();
         let qframes = &qframes;
         for chunk in work.chunks(self.sessions.len()) {
             let outs = parallel(&mut self.sessions, chunk, |s, &(g, t)| {
                 let q = qframes[g];
                 let kept = |k: usize| {
-                    tokens[k].as_ref().ok_or_else(|| {
+                    Self::kept(tokens, k).ok_or_else(|| {
                         Error::Invalid(format!("internal: frame {k}'s tokens were dropped"))
                     })
                 };
@@ -595,7 +647,11 @@ impl PointTracker {
                 Self::match_into(
                     &mut self.pm,
                     &mut self.groups[g],
-                    &mut self.points,
+                    Rows {
+                        points: &mut self.points,
+                        base: self.base,
+                        scratch: &mut self.scratch,
+                    },
                     self.n,
                     q,
                     t,
@@ -614,7 +670,7 @@ impl PointTracker {
     fn match_into(
         pm: &mut PairMatcher,
         group: &mut Group,
-        points: &mut [TrackPoint],
+        rows: Rows<'_>,
         n: usize,
         q: usize,
         t: usize,
@@ -622,11 +678,27 @@ impl PointTracker {
         pmo: Option<&PointmapOutputs>,
     ) -> Result<()> {
         debug_assert_ne!(q, t);
-        // Split the track buffer into the target frame's row and the query frame's row.
-        let (row, query_row) = if t < q {
+        let Rows {
+            points,
+            base,
+            scratch,
+        } = rows;
+        if t < base {
+            return Err(Error::Invalid(format!(
+                "frame {t}'s points were dropped (history); frames {base}.. are kept"
+            )));
+        }
+        let t = t - base;
+        // Split the track buffer into the target frame's row and the query frame's row (a
+        // scratch row when the query frame's points were dropped).
+        let (row, query_row) = if q < base {
+            (&mut points[t * n..(t + 1) * n], scratch)
+        } else if t < q - base {
+            let q = q - base;
             let (a, b) = points.split_at_mut(q * n);
             (&mut a[t * n..(t + 1) * n], &mut b[..n])
         } else {
+            let q = q - base;
             let (a, b) = points.split_at_mut(t * n);
             (&mut b[..n], &mut a[q * n..(q + 1) * n])
         };
@@ -644,7 +716,7 @@ impl PointTracker {
         out: &PairOutputs,
         pointmap: Option<&PointmapOutputs>,
     ) -> Result<()> {
-        let frames = self.tokens.len();
+        let frames = self.frames;
         if query_frame == target || query_frame >= frames || target >= frames {
             return Err(Error::Invalid(format!(
                 "pair ({query_frame}, {target}) is not two distinct frames of the {frames} pushed"
@@ -658,7 +730,11 @@ impl PointTracker {
         Self::match_into(
             &mut self.pm,
             &mut self.groups[g],
-            &mut self.points,
+            Rows {
+                points: &mut self.points,
+                base: self.base,
+                scratch: &mut self.scratch,
+            },
             self.n,
             query_frame,
             target,
@@ -667,22 +743,35 @@ impl PointTracker {
         )
     }
 
-    /// All tracks so far; an error if some query's frame never arrived.
+    /// All tracks so far; an error if some query's frame never arrived, or if frames were
+    /// dropped ([`TrackerOptions::history`]).
     pub fn tracks(&self) -> Result<Tracks> {
-        if let Some(g) = self.groups.iter().find(|g| g.frame >= self.tokens.len()) {
+        if let Some(g) = self.groups.iter().find(|g| g.frame >= self.frames) {
             return Err(Error::Invalid(format!(
                 "query {} starts at frame {}, but only {} frames were given",
-                g.rows[0],
-                g.frame,
-                self.tokens.len()
+                g.rows[0], g.frame, self.frames
+            )));
+        }
+        if self.base > 0 {
+            return Err(Error::Invalid(format!(
+                "the points of frames 0..{} were dropped (history {:?}): read frame(t) while \
+                 streaming, or keep every frame (history None)",
+                self.base, self.opts.history
             )));
         }
         Ok(Tracks {
             n: self.n,
-            frames: self.tokens.len(),
+            frames: self.frames,
             points: self.points.clone(),
         })
     }
+}
+
+/// The track buffer as [`PointTracker::match_into`] writes it.
+struct Rows<'a> {
+    points: &'a mut [TrackPoint],
+    base: usize,
+    scratch: &'a mut [TrackPoint],
 }
 
 /// Runs `f` on each item of `items` (at most `sessions.len()`), one worker thread per item
