@@ -86,8 +86,12 @@ impl I8Isa {
 }
 
 /// `w8 / 2` rounded half to even: the 7-bit weight (in [-64, 64] for `w8` in [-128, 127]).
+/// In integers: `w8 = 2h + r` (`h = w8 >> 1`, floor); an odd `w8` is a tie, rounded up when
+/// `h` is odd.
+#[inline]
 pub fn halve(w8: i8) -> i8 {
-    (f32::from(w8) / 2.0).round_ties_even() as i8
+    let h = w8 >> 1;
+    h + (w8 & h & 1)
 }
 
 /// A constant int8 weight `[k, n]` (row-major, per output channel scales) packed for one
@@ -129,17 +133,29 @@ impl PackedI8 {
         let nr = isa.nr();
         let kq = k.div_ceil(4);
         let panels = n.div_ceil(nr);
-        let mut data = vec![0i8; panels * kq * nr * 4];
+        let plen = kq * nr * 4;
+        let mut data = vec![0i8; panels * plen];
         let mut corr = vec![0i32; panels * nr];
-        for kk in 0..k {
-            let (q, b) = (kk / 4, kk % 4);
-            for j in 0..n {
-                let w = halve(w8[kk * ldw + j]);
-                let (p, c) = (j / nr, j % nr);
-                data[((p * kq + q) * nr + c) * 4 + b] = w;
-                corr[j] += 128 * i32::from(w);
-            }
-        }
+        // One panel (nr columns) at a time, written in order and read a few rows at a time;
+        // panels are independent, so they are packed in parallel. Padding (k past the last
+        // row, columns past n) stays 0.
+        use rayon::prelude::*;
+        data.par_chunks_mut(plen.max(1))
+            .zip(corr.par_chunks_mut(nr))
+            .enumerate()
+            .for_each(|(p, (panel, corr))| {
+                let cols = nr.min(n - p * nr);
+                for (q, quad) in panel.chunks_exact_mut(nr * 4).enumerate() {
+                    for b in 0..4.min(k - q * 4) {
+                        let at = (q * 4 + b) * ldw + p * nr;
+                        for (c, &v) in w8[at..at + cols].iter().enumerate() {
+                            let w = halve(v);
+                            quad[c * 4 + b] = w;
+                            corr[c] += 128 * i32::from(w);
+                        }
+                    }
+                }
+            });
         let pad = |v: &[f32]| -> Vec<f32> {
             let mut p = v[..n].to_vec();
             p.resize(panels * nr, 0.0);
@@ -731,6 +747,40 @@ mod tests {
         }
     }
 
+    /// The panel-parallel weight packing lays out the bytes and column sums of the plain
+    /// element loop (k major, the layout's definition), for shapes off the panel and quad
+    /// sizes and a row stride wider than n.
+    #[test]
+    fn weight_packing_matches_the_element_loop() {
+        for (k, n, ldw) in [
+            (1, 1, 1),
+            (7, 5, 9),
+            (33, 17, 17),
+            (64, 48, 64),
+            (290, 100, 131),
+        ] {
+            let w8: Vec<i8> = (0..k * ldw)
+                .map(|i| ((i * 7919 + 13) % 256) as u8 as i8)
+                .collect();
+            let ws = vec![0.5f32; n];
+            for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
+                let p = PackedI8::new(isa, &w8, (k, ldw, n), &ws, None);
+                let (nr, kq) = (isa.nr(), k.div_ceil(4));
+                let mut data = vec![0i8; n.div_ceil(nr) * kq * nr * 4];
+                let mut corr = vec![0i32; n.div_ceil(nr) * nr];
+                for kk in 0..k {
+                    for j in 0..n {
+                        let w = halve(w8[kk * ldw + j]);
+                        data[(((j / nr) * kq + kk / 4) * nr + j % nr) * 4 + kk % 4] = w;
+                        corr[j] += 128 * i32::from(w);
+                    }
+                }
+                assert_eq!(p.data, data, "{k}x{n} (ldw {ldw}) {isa:?}");
+                assert_eq!(p.corr, corr, "{k}x{n} (ldw {ldw}) {isa:?}");
+            }
+        }
+    }
+
     #[test]
     fn halve_rounds_half_to_even() {
         let got: Vec<i8> = [-128i8, -127, -3, -1, 0, 1, 2, 3, 5, 127]
@@ -738,6 +788,13 @@ mod tests {
             .map(|&w| halve(w))
             .collect();
         assert_eq!(got, [-64, -64, -2, 0, 0, 0, 1, 2, 2, 64]);
+        for w in i8::MIN..=i8::MAX {
+            assert_eq!(
+                halve(w),
+                (f32::from(w) / 2.0).round_ties_even() as i8,
+                "{w}"
+            );
+        }
     }
 
     /// Hand case: q = [[1, -2, 3]], w8 = [[2], [4], [-6]] (w7 = [1, 2, -3]), ws = 0.5 (doubled:

@@ -182,9 +182,14 @@ fn load_plan(
     int8: super::int8linear::Int8Policy,
 ) -> Result<Plan> {
     tract_settings();
+    let mut phases = super::optimize::LoadPhases::new(path.file_name().map_or_else(
+        || path.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    ));
     let mut model = tract_onnx::onnx()
         .model_for_path(path)
         .map_err(|e| tract_err(path, "cannot load ONNX graph", e))?;
+    phases.lap("parse");
     for (i, shape) in inputs.iter().enumerate() {
         model = model
             .with_input_fact(i, f32::fact(shape.clone()).into())
@@ -203,10 +208,12 @@ fn load_plan(
             .select_output_outlets(&outlets)
             .map_err(|e| tract_err(path, "cannot select outputs", e))?;
     }
-    super::optimize::optimize(model, int8)
+    let plan = super::optimize::optimize_timed(model, int8, &mut phases)
         .map_err(|e| tract_err(path, "cannot optimise graph", e))?
         .into_runnable()
-        .map_err(|e| tract_err(path, "cannot plan graph", e))
+        .map_err(|e| tract_err(path, "cannot plan graph", e))?;
+    phases.lap("plan");
+    Ok(plan)
 }
 
 impl Network {

@@ -21,31 +21,55 @@ use tract_onnx::tract_core::prelude::tract_data::TooEarly;
 /// patch then swaps the values something non-constant reads for constants. Returns how many
 /// values were swapped in.
 pub fn fold_constants(model: &mut TypedModel) -> TractResult<usize> {
+    use rayon::prelude::*;
     let mut values: HashMap<OutletId, TValue> = HashMap::new();
+    // Candidates: non-source nodes with inputs, in evaluation order. They are evaluated in
+    // waves: every candidate whose inputs are all known, in parallel (the weights' chains are
+    // independent of each other), until a wave finds none. The same nodes fold as in one
+    // sequential pass, since a node is only ever evaluated once its inputs are known.
+    let mut pending: Vec<usize> = Vec::new();
     for id in model.eval_order()? {
         let node = &model.nodes[id];
         if node.op_is::<Const>() {
             if let Some(k) = &model.outlet_fact(OutletId::new(id, 0))?.konst {
                 values.insert(OutletId::new(id, 0), k.clone().into_tvalue());
             }
-            continue;
+        } else if !node.inputs.is_empty() && !node.op_is::<TypedSource>() {
+            pending.push(id);
         }
-        if node.inputs.is_empty()
-            || node.op_is::<TypedSource>()
-            || !node.inputs.iter().all(|i| values.contains_key(i))
-        {
-            continue;
+    }
+    loop {
+        let (ready, rest): (Vec<usize>, Vec<usize>) = pending.iter().partition(|&&id| {
+            model.nodes[id]
+                .inputs
+                .iter()
+                .all(|i| values.contains_key(i))
+        });
+        if ready.is_empty() {
+            break;
         }
-        let inputs = node.inputs.iter().map(|i| values[i].clone()).collect();
-        match node.op.eval_out_of_plan(inputs) {
-            Ok(Some(outputs)) => {
-                for (ix, v) in outputs.into_iter().enumerate() {
-                    values.insert(OutletId::new(id, ix), v);
+        pending = rest;
+        let evaluated: Vec<(usize, TractResult<Option<TVec<TValue>>>)> = ready
+            .par_iter()
+            .map(|&id| {
+                let node = &model.nodes[id];
+                let inputs = node.inputs.iter().map(|i| values[i].clone()).collect();
+                (id, node.op.eval_out_of_plan(inputs))
+            })
+            .collect();
+        for (id, r) in evaluated {
+            match r {
+                Ok(Some(outputs)) => {
+                    for (ix, v) in outputs.into_iter().enumerate() {
+                        values.insert(OutletId::new(id, ix), v);
+                    }
+                }
+                Ok(None) => {}
+                Err(e) if e.root_cause().is::<TooEarly>() => {}
+                Err(e) => {
+                    return Err(e.context(format!("folding constant node {}", model.nodes[id])))
                 }
             }
-            Ok(None) => {}
-            Err(e) if e.root_cause().is::<TooEarly>() => {}
-            Err(e) => return Err(e.context(format!("folding constant node {node}"))),
         }
     }
     let outputs: Vec<OutletId> = model.output_outlets()?.to_vec();
@@ -83,23 +107,69 @@ pub fn fold_constants(model: &mut TypedModel) -> TractResult<usize> {
 /// matmuls against constant weights (`sgemm`, AVX-512 CPUs), tract's codegen, and a last fold
 /// for anything the codegen derived from weights.
 pub fn optimize(model: InferenceModel, int8: Int8Policy) -> TractResult<TypedModel> {
+    optimize_timed(model, int8, &mut LoadPhases::new("graph"))
+}
+
+/// Time spent in each load phase of one graph, printed to stderr when the environment sets
+/// `POINTST3R_LOAD_PROFILE=1` (`load profile: <graph> <phase> <seconds>`), else nothing.
+pub struct LoadPhases {
+    label: String,
+    at: Option<std::time::Instant>,
+}
+
+impl LoadPhases {
+    /// Starts timing `label`'s phases if profiling is on.
+    pub fn new(label: impl Into<String>) -> Self {
+        let on = std::env::var_os("POINTST3R_LOAD_PROFILE").is_some_and(|v| v == "1");
+        LoadPhases {
+            label: label.into(),
+            at: on.then(std::time::Instant::now),
+        }
+    }
+
+    /// Ends phase `name` (and starts the next).
+    pub fn lap(&mut self, name: &str) {
+        if let Some(at) = self.at.as_mut() {
+            eprintln!(
+                "load profile: {} {name} {:.3}",
+                self.label,
+                at.elapsed().as_secs_f64()
+            );
+            *at = std::time::Instant::now();
+        }
+    }
+}
+
+/// [`optimize`], timing its phases.
+pub fn optimize_timed(
+    model: InferenceModel,
+    int8: Int8Policy,
+    phases: &mut LoadPhases,
+) -> TractResult<TypedModel> {
     let mut model = model.into_typed()?;
+    phases.lap("into_typed");
     // Weights as plain constants first (f16 casts, int8 dequantisation, broadcast axes), so
     // the int8 patterns below see their constant operands.
     fold_constants(&mut model)?;
+    phases.lap("fold");
     if super::qops::fuse_dynquant(&mut model)? > 0 {
         super::qops::fuse_rescale(&mut model)?;
+        phases.lap("int8 fusions");
         // Each int8 layer to the kernel measured fastest here (ours, tract's, or f32).
         super::int8linear::swap_int8_layers(&mut model, int8)?;
+        phases.lap("int8 kernels (choice, packing)");
     }
     model.declutter()?;
     if fold_constants(&mut model)? > 0 {
         model.declutter()?;
     }
+    phases.lap("declutter");
     super::sgemm::swap_matmuls(&mut model)?;
     super::attention::fuse_attention(&mut model)?;
+    phases.lap("f32 matmul and attention swaps");
     model.optimize()?;
     fold_constants(&mut model)?;
+    phases.lap("tract optimize");
     Ok(model)
 }
 
