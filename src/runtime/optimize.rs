@@ -77,6 +77,7 @@ pub fn fold_constants(model: &mut TypedModel) -> TractResult<usize> {
     let mut swapped = 0;
     let mut keys: Vec<OutletId> = values.keys().copied().collect();
     keys.sort();
+    let mut in_place = Vec::new();
     for outlet in keys {
         let node = &model.nodes[outlet.node];
         if node.op_is::<Const>() {
@@ -87,15 +88,40 @@ pub fn fold_constants(model: &mut TypedModel) -> TractResult<usize> {
             !(0..succ.outputs.len()).all(|ix| values.contains_key(&OutletId::new(s.node, ix)))
         });
         if read_by_non_const || outputs.contains(&outlet) {
-            let name = format!("{}.folded.{}", node.name, outlet.slot);
             let t = values[&outlet].clone().into_tensor().into_arc_tensor();
-            let wire = patch.add_const(name, t)?;
-            patch.shunt_outside(model, outlet, wire)?;
+            if node.outputs.len() == 1 {
+                in_place.push((outlet.node, t));
+            } else {
+                let name = format!("{}.folded.{}", node.name, outlet.slot);
+                let wire = patch.add_const(name, t)?;
+                patch.shunt_outside(model, outlet, wire)?;
+            }
             swapped += 1;
         }
     }
+    // A single-output node becomes the constant it evaluates to where it stands (its readers
+    // keep their inputs; it drops its own), which costs nothing per reader, unlike a patch
+    // that rewires each; what fed only it is dropped by the compaction.
+    for (id, t) in in_place {
+        let inputs = std::mem::take(&mut model.nodes[id].inputs);
+        for (slot, i) in inputs.iter().enumerate() {
+            model.nodes[i.node].outputs[i.slot]
+                .successors
+                .retain(|s| *s != InletId::new(id, slot));
+        }
+        let fact = TypedFact::try_from(t.clone())?;
+        let op = match &fact.exotic_fact {
+            Some(exotic) => Const::new_with_exotic_fact(t, exotic.clone())?,
+            None => Const::new(t)?,
+        };
+        let node = &mut model.nodes[id];
+        node.outputs[0].fact = fact;
+        node.op = Box::new(op);
+    }
     if swapped > 0 {
-        patch.apply(model)?;
+        if !patch.nodes.is_empty() {
+            patch.apply(model)?;
+        }
         *model = std::mem::take(model).into_compact()?;
     }
     Ok(swapped)
