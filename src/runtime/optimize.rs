@@ -17,9 +17,9 @@ use tract_onnx::tract_core::ops::source::TypedSource;
 use tract_onnx::tract_core::prelude::tract_data::TooEarly;
 
 /// Replaces every node whose inputs are all constant with the constant it evaluates to,
-/// whatever its size. One pass in evaluation order computes every constant-only value; one
-/// patch then swaps the values something non-constant reads for constants. Returns how many
-/// values were swapped in.
+/// whatever its size. Every constant-only value is computed (in parallel waves); each value
+/// something non-constant reads becomes a constant (a single-output node in place, others
+/// through one patch). Returns how many values were swapped in.
 pub fn fold_constants(model: &mut TypedModel) -> TractResult<usize> {
     use rayon::prelude::*;
     let mut values: HashMap<OutletId, TValue> = HashMap::new();
