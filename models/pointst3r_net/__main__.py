@@ -1,4 +1,4 @@
-"""python -m pointst3r_net {export,train,evaluate,track,golden,flops,pack,import-bundle,calibrate-vis} ..."""
+"""python -m pointst3r_net {export,train,evaluate,track,golden,flops,pack,teacher,import-bundle,calibrate-vis} ..."""
 import sys
 
 
@@ -11,6 +11,7 @@ def main():
         "evaluate": "pointst3r_net.evaluate",
         "track": "pointst3r_net.track_dataset",
         "pack": "pointst3r_net.data:pack_main",
+        "teacher": "pointst3r_net.teacher",
         "import-bundle": "pointst3r_net.onnx_import",
         "calibrate-vis": "pointst3r_net.calibrate",
     }

@@ -206,7 +206,8 @@ def correspondences(vi: View, vj: View, rel: float, abs_: float) -> dict:
     scale = np.nanmean(np.linalg.norm(Xc, axis=-1)) if valid.any() else 1.0
     with np.errstate(invalid="ignore"):
         dynamic = valid & (np.linalg.norm(Xw2 - Xw, axis=-1) > 1e-4 * scale)
-    return {"valid": valid, "q": np.stack([qx, qy], -1), "inframe": inframe, "visible": visible,
+    uv = np.stack([np.nan_to_num(u, nan=-1.0), np.nan_to_num(v, nan=-1.0)], -1)
+    return {"valid": valid, "q": np.stack([qx, qy], -1), "uv": uv, "inframe": inframe, "visible": visible,
             "dynamic": dynamic, "Xi_cam": Xc}
 
 
@@ -231,6 +232,9 @@ def pair_targets(vi: View, vj: View, rel: float, abs_: float) -> dict:
         "m1": idx1.astype(np.int64),
         "m2": (q[:, 1] * W + q[:, 0]).astype(np.int64),
         "mdyn": c12["dynamic"].reshape(-1)[idx1],
+        # the exact (sub-pixel) position of each match in view 2, raster convention (pixel
+        # (x, y) covers [x, x+1) x [y, y+1)): m2 is the pixel that contains it
+        "m2xy": c12["uv"].reshape(-1, 2)[idx1].astype(np.float32),
     }
 
 
@@ -299,14 +303,14 @@ def crop_window(rng, box, out_w, out_h, crop_w, crop_h):
 
 
 def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=None, ij=None, crop=None,
-              stride_weights="linear") -> dict:
+              stride_weights="linear", teacher=None) -> dict:
     """One training pair at out_w x out_h, or with crop=(cw, ch) a cw x ch window at the same
     scale, over the same region of both frames (the token grid shrinks; RoPE is relative)."""
     vid = vid if vid is not None else ds.videos[int(rng.integers(len(ds.videos)))]
     a = ds.annotations(vid)
     T = a["depth"].shape[0]
     i, j = ij if ij is not None else sample_pair(rng, T, strides, stride_weights)
-    views = []
+    views, boxes = [], []
     shared = None
     for t in (i, j):
         rgb = ds.frame(vid, t)
@@ -322,6 +326,7 @@ def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=No
             if augment:
                 v.rgb = color_jitter(rng, v.rgb)
             views.append(v)
+            boxes.append(box)
             continue
         box = random_box(rng, W, H, out_w, out_h, augment)
         v = make_view(rgb, a["depth"][t], a["object_id"][t], a["intrinsics"][t], a["extrinsics_w2c"][t],
@@ -329,7 +334,15 @@ def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=No
         if augment:
             v.rgb = color_jitter(rng, v.rgb)
         views.append(v)
+        boxes.append(box)
     tg = pair_targets(views[0], views[1], ds.rel, ds.abs)
+    if teacher is not None and teacher.has(vid):
+        from .teacher import sample_teacher
+
+        vh, vw = views[0].depth.shape
+        maps = teacher.video(vid)
+        for key, t, box in (("teach1", i, boxes[0]), ("teach2", j, boxes[1])):
+            tg[key] = sample_teacher(maps[t], teacher.stride, box, vw, vh)
     tg["img1"] = views[0].rgb
     tg["img2"] = views[1].rgb
     tg["meta"] = (vid, i, j)

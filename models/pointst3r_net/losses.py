@@ -27,6 +27,19 @@ class LossConfig:
     match_conf_alpha: float = 10.0
     npos: int = 4096  # positives per pair (padded with negatives when fewer)
     dyn_ratio: float = 0.95  # r: share of the positives budget given to dynamic correspondences
+    # dense localisation term (not in the paper): for up to `dense_queries` of the sampled
+    # positives, cross-entropy of the softmax over *every* pixel of view 2 against the bilinear
+    # weights of the exact sub-pixel match on its four nearest pixel centres. Every neighbour of
+    # the true pixel is a negative, so the loss cares about the last pixel.
+    w_dense: float = 0.0
+    dense_temperature: float = 0.05
+    dense_queries: int = 512
+    # teacher similarity distillation (not in the paper): KL(teacher || student) of the softmax
+    # over view 2's pixels for `distill_queries` random pixels of view 1
+    w_distill: float = 0.0
+    distill_temperature: float = 0.05
+    distill_teacher_temperature: float = 0.05
+    distill_queries: int = 256
 
 
 def _avg_dist_norm(p1, p2, v1, v2):
@@ -62,7 +75,42 @@ def sample_matches(m1, m2, mdyn, npos: int, dyn_ratio: float, rng: np.random.Gen
     n_sta = min(len(sta_idx), int(round((1 - dyn_ratio) * npos)))
     pick = np.concatenate([rng.choice(dyn_idx, n_dyn, replace=False) if n_dyn else np.zeros(0, np.int64),
                            rng.choice(sta_idx, n_sta, replace=False) if n_sta else np.zeros(0, np.int64)])
-    return m1[pick], m2[pick], mdyn[pick]
+    return m1[pick], m2[pick], mdyn[pick], pick
+
+
+def bilinear_targets(xy: np.ndarray, W: int, H: int):
+    """Exact match positions [P,2] (raster convention) -> the four nearest pixel centres' flat
+    indices [P,4] and bilinear weights [P,4] (weights of centres outside the frame moved to the
+    nearest inside one by clamping, so each row sums to 1)."""
+    x = xy[:, 0].astype(np.float64) - 0.5
+    y = xy[:, 1].astype(np.float64) - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = x - x0, y - y0
+    idx, wts = [], []
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            xi = np.clip(x0 + dx, 0, W - 1).astype(np.int64)
+            yi = np.clip(y0 + dy, 0, H - 1).astype(np.int64)
+            idx.append(yi * W + xi)
+            wts.append(wx * wy)
+    return np.stack(idx, 1), np.stack(wts, 1).astype(np.float32)
+
+
+def dense_localisation_loss(d1, d2, i1, tidx, tw, temperature):
+    """d1, d2: [HW, D] unit descriptors; i1: [P] query pixels of view 1; tidx, tw: [P,4]
+    target pixels of view 2 and their weights. -> [P] cross-entropy over all of view 2."""
+    logp = torch.log_softmax(d1[i1] @ d2.T / temperature, dim=1)  # [P, HW]
+    return -(logp.gather(1, tidx) * tw).sum(1)
+
+
+def distill_loss(d1, d2, t1, t2, q, ts, tt):
+    """Similarity distillation: KL(p_teacher || p_student) over view 2's pixels for query
+    pixels q of view 1. d*: [HW, D] student unit descriptors, t*: [HW, C] teacher unit
+    descriptors at the same pixels. -> [P]."""
+    with torch.no_grad():
+        pt = torch.softmax(t1[q] @ t2.T / tt, dim=1)
+    logps = torch.log_softmax(d1[q] @ d2.T / ts, dim=1)
+    return (pt * (torch.log(pt.clamp(min=1e-12)) - logps)).sum(1)
 
 
 def infonce_pair(d1, d2, c1, c2, i1, i2, neg1, neg2, temperature, match_conf, conf_alpha):
@@ -90,11 +138,28 @@ def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
     c1 = pred["desc_conf1"].reshape(B, -1)
     c2 = pred["desc_conf2"].reshape(B, -1)
     HW = d1.shape[1]
-    stat, dyn = [], []
+    H, W = pred["desc1"].shape[1:3]
+    stat, dyn, dense_s, dense_d, dist = [], [], [], [], []
     for b in range(B):
-        m1, m2, md = sample_matches(batch["m1"][b], batch["m2"][b], batch["mdyn"][b], cfg.npos, cfg.dyn_ratio, rng)
+        if cfg.w_distill > 0 and "teach1" in batch and batch["teach1"][b] is not None:
+            t1 = batch["teach1"][b].reshape(HW, -1)
+            t2 = batch["teach2"][b].reshape(HW, -1)
+            q = torch.as_tensor(rng.choice(HW, min(cfg.distill_queries, HW), replace=False), device=d1.device)
+            dist.append(distill_loss(d1[b], d2[b], t1, t2, q, cfg.distill_temperature, cfg.distill_teacher_temperature))
+        m1, m2, md, pick = sample_matches(batch["m1"][b], batch["m2"][b], batch["mdyn"][b], cfg.npos, cfg.dyn_ratio,
+                                          rng)
         if len(m1) == 0:
             continue
+        if cfg.w_dense > 0:
+            sub = np.arange(len(m1)) if len(m1) <= cfg.dense_queries else rng.choice(len(m1), cfg.dense_queries,
+                                                                                     replace=False)
+            tidx, tw = bilinear_targets(batch["m2xy"][b][pick[sub]], W, H)
+            ld_ = dense_localisation_loss(d1[b], d2[b], torch.as_tensor(m1[sub], device=d1.device),
+                                          torch.as_tensor(tidx, device=d1.device),
+                                          torch.as_tensor(tw, device=d1.device), cfg.dense_temperature)
+            mds = torch.as_tensor(md[sub], device=d1.device)
+            dense_s.append(ld_[~mds])
+            dense_d.append(ld_[mds])
         npad = max(0, cfg.npos - len(m1))
         # pad with negatives: random pixels not among the sampled ones
         n1 = rng.choice(np.setdiff1d(np.arange(HW), m1), min(npad, HW - len(np.unique(m1))), replace=False)
@@ -106,9 +171,16 @@ def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
         stat.append(l[~mdt])
         dyn.append(l[mdt])
     zero = d1.new_zeros(())
+
+    def mean(parts):
+        x = torch.cat(parts) if parts else d1.new_zeros(0)
+        return x.mean() if x.numel() else zero
+
+    extra = {"dense_static": mean(dense_s), "dense_dynamic": mean(dense_d), "distill": mean(dist)}
     ls = torch.cat(stat) if stat else d1.new_zeros(0)
     ld = torch.cat(dyn) if dyn else d1.new_zeros(0)
-    return (ls.mean() if ls.numel() else zero), (ld.mean() if ld.numel() else zero), int(ls.numel()), int(ld.numel())
+    return (ls.mean() if ls.numel() else zero), (ld.mean() if ld.numel() else zero), int(ls.numel()), \
+        int(ld.numel()), extra
 
 
 def balanced_bce(logits, target, valid):
@@ -137,11 +209,21 @@ def total_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
         regr_log = float(regr)
     else:
         regr, parts, regr_log = pred["desc1"].new_zeros(()), {}, float("nan")
-    ls, ld, ns, nd = matching_loss(pred, batch, cfg, rng)
+    ls, ld, ns, nd, extra = matching_loss(pred, batch, cfg, rng)
     vis = pred["desc1"].new_zeros(())
     if "vis1" in pred:
         vis = balanced_bce(pred["vis1"], batch["vis1"], batch["valid1"]) + balanced_bce(pred["vis2"], batch["vis2"], batch["valid2"])
     total = regr + cfg.w_static * ls + cfg.w_dynamic * ld + cfg.w_vis * vis
+    # the dense term weighs static and dynamic queries by the same w_dense (their shares follow r)
+    dense = extra["dense_static"] + extra["dense_dynamic"]
+    if cfg.w_dense > 0:
+        total = total + cfg.w_dense * dense
+    if cfg.w_distill > 0:
+        total = total + cfg.w_distill * extra["distill"]
     logs = {"total": float(total), "conf_regr": regr_log, "match_static": float(ls), "match_dynamic": float(ld),
             "vis": float(vis), "n_static": ns, "n_dynamic": nd, **parts}
+    if cfg.w_dense > 0:
+        logs.update(dense_static=float(extra["dense_static"]), dense_dynamic=float(extra["dense_dynamic"]))
+    if cfg.w_distill > 0:
+        logs["distill"] = float(extra["distill"])
     return total, logs

@@ -31,16 +31,17 @@ from .model import PointSt3RNet, build_model, normalise_image
 DEFAULT_STRIDES = "10,30,50,70,90,110,130,150,170"
 
 
-def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop=None, stride_weights="linear"):
+def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop=None, stride_weights="linear",
+               teacher=None):
     items = []
     for b in range(batch_size):
         if fixed is not None:
             vid, i, j = fixed[b % len(fixed)]
             items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, vid=vid, ij=(i, j),
-                                   crop=crop, stride_weights=stride_weights))
+                                   crop=crop, stride_weights=stride_weights, teacher=teacher))
         else:
             items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, crop=crop,
-                                   stride_weights=stride_weights))
+                                   stride_weights=stride_weights, teacher=teacher))
     img1 = torch.from_numpy(np.stack([it["img1"] for it in items])).permute(0, 3, 1, 2)
     img2 = torch.from_numpy(np.stack([it["img2"] for it in items])).permute(0, 3, 1, 2)
     batch = {"img1": normalise_image(img1), "img2": normalise_image(img2)}
@@ -48,9 +49,13 @@ def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop
         batch[k] = torch.from_numpy(np.stack([it[k] for it in items]))
     for k in ("valid1", "valid2", "vis1", "vis2"):
         batch[k] = torch.from_numpy(np.stack([it[k] for it in items]))
-    for k in ("m1", "m2", "mdyn"):
+    for k in ("m1", "m2", "mdyn", "m2xy"):
         batch[k] = [it[k] for it in items]
     batch["meta"] = [it["meta"] for it in items]
+    if teacher is not None:
+        # per item: a frame of a video without teacher maps has None (no distillation term)
+        for k in ("teach1", "teach2"):
+            batch[k] = [torch.from_numpy(it[k]) if k in it else None for it in items]
     return batch
 
 
@@ -170,7 +175,12 @@ def train(args) -> dict:
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
     lcfg = LossConfig(npos=args.npos, dyn_ratio=args.dyn_ratio, temperature=args.temperature,
                       w_static=args.w_static, w_dynamic=args.w_dynamic, w_vis=args.w_vis,
-                      match_conf=not args.no_match_conf, match_conf_alpha=args.match_conf_alpha)
+                      match_conf=not args.no_match_conf, match_conf_alpha=args.match_conf_alpha,
+                      w_dense=args.w_dense, dense_temperature=args.dense_temperature,
+                      dense_queries=args.dense_queries, w_distill=args.w_distill,
+                      distill_temperature=args.distill_temperature,
+                      distill_teacher_temperature=args.distill_teacher_temperature,
+                      distill_queries=args.distill_queries)
     strides = [int(s) for s in args.strides.split(",")]
     start, history = 0, []
     last = out / "last.pth"
@@ -190,12 +200,21 @@ def train(args) -> dict:
         b0 = make_batch(ds, rng0, cfg, args.batch, strides, augment=False)
         fixed = b0["meta"]
     crop = parse_crop(args.crop, cfg)
+    teacher = None
+    if args.teacher:
+        from .teacher import TeacherMaps
+
+        teacher = TeacherMaps(args.teacher, ds)
+        if args.w_distill <= 0:
+            raise SystemExit("error: --teacher given but --w-distill is 0: nothing would use it")
+    elif args.w_distill > 0:
+        raise SystemExit("error: --w-distill needs --teacher")
 
     def build(step):
         rng = np.random.default_rng([args.seed, step])
         c, _ = step_plan(step, args, crop)
         b = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed,
-                       crop=c, stride_weights=args.stride_weights)
+                       crop=c, stride_weights=args.stride_weights, teacher=teacher)
         return rng, b
 
     net.train()
@@ -211,6 +230,9 @@ def train(args) -> dict:
         _, run_pm = step_plan(step, args, crop)
         lcfg.dyn_ratio = dyn_ratio_at(step, args)
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        for k in ("teach1", "teach2"):
+            if k in batch:
+                batch[k] = [v.to(device) if v is not None else None for v in batch[k]]
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args.steps, args.lr, args.lr_min, args.warmup)
         if autocast is not None:
@@ -286,6 +308,17 @@ def build_parser():
     ap.add_argument("--no-match-conf", action="store_true",
                     help="plain InfoNCE (no descriptor-confidence weighting of the matching loss)")
     ap.add_argument("--match-conf-alpha", type=float, default=10.0)
+    ap.add_argument("--w-dense", type=float, default=0.0,
+                    help="weight of the dense localisation term: softmax over every pixel of view 2 against the "
+                         "exact sub-pixel match's bilinear weights (0: off, the paper's losses only)")
+    ap.add_argument("--dense-temperature", type=float, default=0.05)
+    ap.add_argument("--dense-queries", type=int, default=512, help="positives per pair in the dense term")
+    ap.add_argument("--teacher", help="teacher descriptor maps for --data (python -m pointst3r_net teacher): "
+                    "enables similarity distillation with --w-distill")
+    ap.add_argument("--w-distill", type=float, default=0.0)
+    ap.add_argument("--distill-temperature", type=float, default=0.05, help="student softmax temperature")
+    ap.add_argument("--distill-teacher-temperature", type=float, default=0.05)
+    ap.add_argument("--distill-queries", type=int, default=256, help="random view-1 pixels per pair")
     ap.add_argument("--strides", default=DEFAULT_STRIDES)
     ap.add_argument("--stride-weights", default="linear", choices=["linear", "uniform"],
                     help="stride probability: growing linearly with the stride (default) or uniform")
