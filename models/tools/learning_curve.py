@@ -48,6 +48,8 @@ def score(snap: Path, val: Path, work: Path, binary: Path, threads: int, python:
         out[f"{part}_delta_avg"] = metric(d, "average_pts_within_thresh")
         out[f"{part}_aj"] = metric(d, "average_jaccard")
         out[f"{part}_oa"] = metric(d, "occlusion_accuracy")
+        for px in (1, 2):
+            out[f"{part}_within_{px}"] = metric(d, f"pts_within_{px}")
     return out
 
 
