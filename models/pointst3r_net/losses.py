@@ -5,6 +5,10 @@ total = ConfLoss(Regr3D(L21, avg-distance normalisation), alpha=0.2)
       + w_dynamic * ConfMatching(InfoNCE, T=0.05) over dynamic correspondences
       + w_vis     * balanced BCE on the visibility logits
 with w_static = w_dynamic = 0.075, w_vis = 1.0 (paper, Eq. final_loss).
+
+Beyond the paper, off by default: + w_dense * the dense sub-pixel localisation cross-entropy
+(softmax over every pixel of view 2) and + w_distill * the similarity distillation KL from a
+pretrained teacher's descriptors (issue 23; models/README.md, "Localisation and distillation").
 """
 from __future__ import annotations
 
