@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode};
 use image::RgbImage;
-use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
 
 /// Synthetic noise at the network's input size (the same frames as `examples/bench_frames.rs`
 /// and `benches/ort_compare.py`).

@@ -1,11 +1,11 @@
 //! f32 matrix products on the full network's shapes (768 tokens) and the small model's (192):
-//! our kernel (`pointst3r::runtime::sgemm`) against tract's own plan for the same one-node
+//! our kernel (`pointst3r::runtime::kernels::sgemm`, swapped in by `runtime::ops::matmul`) against tract's own plan for the same one-node
 //! model, in the same run. Criterion's "GiB/s" column is not used: read the elements/s as
 //! multiply-adds per second (throughput = m * k * n).
 //!
 //! Group `attention`: one attention block's heads (`softmax(Q K^T / 8) V`, 64-wide heads, the
 //! decoder's 12 and the small model's 2 at 192 tokens) three ways: tract alone, our products
-//! unfused, and fused (`pointst3r::runtime::attention`). Elements/s are multiply-adds of the
+//! unfused, and fused (`pointst3r::runtime::ops::attention`). Elements/s are multiply-adds of the
 //! two products.
 //!
 //! Group `int8`: a quantised layer's product three ways on the same shape, as plain calls:
@@ -17,8 +17,8 @@
 //! `cargo bench --bench sgemm -- --warm-up-time 1 --measurement-time 3`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use pointst3r::runtime::attention::fuse_attention;
-use pointst3r::runtime::sgemm::swap_matmuls;
+use pointst3r::runtime::ops::attention::fuse_attention;
+use pointst3r::runtime::ops::matmul::swap_matmuls;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::axes::AxesMapping;
 use tract_onnx::tract_core::ops::einsum::EinSum;
@@ -140,9 +140,9 @@ fn bench_attention(cr: &mut Criterion) {
 }
 
 fn bench_int8(cr: &mut Criterion) {
-    use pointst3r::runtime::i8gemm::{gemm_i8, I8Isa, PackedI8};
-    use pointst3r::runtime::int8linear::Int8Linear;
-    use pointst3r::runtime::sgemm::{sgemm_packed, Isa, PackedB};
+    use pointst3r::runtime::kernels::i8gemm::{gemm_i8, I8Isa, PackedI8};
+    use pointst3r::runtime::kernels::sgemm::{sgemm_packed, Isa, PackedB};
+    use pointst3r::runtime::ops::int8linear::Int8Linear;
     let mut g = cr.benchmark_group("int8");
     g.sample_size(10);
     let shapes = [

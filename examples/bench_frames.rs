@@ -32,7 +32,7 @@
 //! tract runs each graph on one thread in this build (tract-linalg's `multithread-mm` feature
 //! is off); `--threads` is the tracker's parallelism across frames and pairs.
 //!
-//! [`ModelTracker::track`]: pointst3r::runtime::ModelTracker::track
+//! [`ModelTracker::track`]: pointst3r::ModelTracker::track
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -40,7 +40,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use image::RgbImage;
-use pointst3r::runtime::{Bundle, LoadOptions, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, LoadOptions, Network, PointTracker, Query, TrackerOptions};
 
 #[derive(Parser)]
 #[command(about = "Time the pointst3r runtime on a bundle (JSON on stdout)")]
@@ -89,7 +89,7 @@ fn frame(f: u32, w: u32, h: u32) -> RgbImage {
 }
 
 /// Appends targets 1.. of `all` (network pixels, rounded) and their visibility.
-fn collect(all: &pointst3r::runtime::Tracks, tracks: &mut Vec<[i64; 2]>, visible: &mut Vec<bool>) {
+fn collect(all: &pointst3r::Tracks, tracks: &mut Vec<[i64; 2]>, visible: &mut Vec<bool>) {
     for t in 1..all.num_frames() {
         for q in 0..all.num_queries() {
             let p = all.get(q, t);

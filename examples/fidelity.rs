@@ -16,7 +16,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use clap::Parser;
 use pointst3r::data::{self, Format};
-use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
 
 #[derive(Parser)]
 #[command(about = "Track and descriptor agreement of a bundle with a reference bundle")]

@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use pointst3r::runtime::{Bundle, LoadOptions, Network};
+use pointst3r::{Bundle, LoadOptions, Network};
 
 fn status_kib(key: &str) -> u64 {
     std::fs::read_to_string("/proc/self/status")

@@ -14,7 +14,7 @@
 
 use std::time::Instant;
 
-use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
 
 fn status_kib(key: &str) -> u64 {
     std::fs::read_to_string("/proc/self/status")
@@ -54,7 +54,7 @@ fn main() -> anyhow::Result<()> {
         if !p.exists() {
             break;
         }
-        clip.push(pointst3r::imageio::read_rgb(&p)?);
+        clip.push(pointst3r::io::imageio::read_rgb(&p)?);
     }
     anyhow::ensure!(!clip.is_empty(), "no frames in assets/clip");
     let (w, h) = clip[0].dimensions();
@@ -116,7 +116,7 @@ fn main() -> anyhow::Result<()> {
             b.0,
             b.1 - a.1,
             (b.1 - a.1) * 1024.0 / (b.0 - a.0).max(1) as f64,
-            queries.len() * std::mem::size_of::<pointst3r::runtime::TrackPoint>(),
+            queries.len() * std::mem::size_of::<pointst3r::TrackPoint>(),
             a.2,
             b.2,
             start.elapsed().as_secs_f64()

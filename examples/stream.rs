@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
@@ -16,9 +16,9 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or_else(|| "models/pointst3r-small".into()),
     );
     let net = Network::load(&Bundle::open(&bundle)?)?;
-    let source = pointst3r::frames::FrameSource::open(&frames)?;
+    let source = pointst3r::io::frames::FrameSource::open(&frames)?;
     let (w, h) = source.size();
-    let queries: Vec<Query> = pointst3r::track_io::grid_queries(4, 0, (w, h));
+    let queries: Vec<Query> = pointst3r::io::tracks::grid_queries(4, 0, (w, h));
     let mut tracker = PointTracker::new(net.into(), (w, h), &queries, TrackerOptions::default())?;
     for frame in source.frames()? {
         let start = std::time::Instant::now();

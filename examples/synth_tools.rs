@@ -115,7 +115,7 @@ fn measure(preset: &str, n: usize) -> Result<()> {
             }
         }
         let path = root.join(ds.name(i)).join("annotations.npz");
-        let mut z = pointst3r::npz::NpzReader::open(&path)?;
+        let mut z = pointst3r::io::npz::NpzReader::open(&path)?;
         oof += z
             .read_bool("out_of_frame", 2)?
             .iter()

@@ -60,7 +60,7 @@ fn plan(proto: &tract_onnx::pb::ModelProto, shapes: &[Vec<usize>]) -> Result<Pla
             .with_input_fact(i, f32::fact(s.clone()).into())
             .map_err(|e| tract_err("calibration input", e))?;
     }
-    optimize::optimize(m, crate::runtime::int8linear::Int8Policy::FromEnv)
+    optimize::optimize(m, crate::runtime::ops::int8linear::Int8Policy::FromEnv)
         .and_then(|m| m.into_runnable())
         .map_err(|e| tract_err("optimising a calibration graph", e))
 }

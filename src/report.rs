@@ -15,9 +15,10 @@ use serde::{Deserialize, Serialize};
 use crate::data::{self, Format};
 use crate::error::{Error, Result};
 use crate::eval::{self, PredictionWriter};
+use crate::io::npz::NpzReader;
 use crate::metrics::QueryMode;
-use crate::npz::NpzReader;
-use crate::runtime::{Bundle, ModelTracker, Network, PointTracker, Query, TrackerOptions};
+use crate::runtime::{Bundle, Network};
+use crate::tracker::{ModelTracker, PointTracker, Query, TrackerOptions};
 
 /// Queries of the latency measurement (an 8 x 8 grid on the first frame).
 pub const LATENCY_QUERIES: usize = 64;

@@ -162,7 +162,7 @@ pub fn render(
 pub fn write_gif(path: &Path, frames: &[RgbImage], fps: u32) -> Result<()> {
     use image::codecs::gif::{GifEncoder, Repeat};
     use std::io::Write;
-    crate::track_io::write_atomic_with(path, |tmp| {
+    crate::io::write_atomic_with(path, |tmp| {
         let file = std::fs::File::create(tmp).map_err(|e| Error::io(tmp, e))?;
         let mut w = std::io::BufWriter::new(file);
         {

@@ -6,8 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use pointst3r::npz::NpzReader;
-use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::io::npz::NpzReader;
+use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
@@ -112,12 +112,12 @@ fn committed_model_matches_pytorch() {
 }
 
 /// On AVX-512 CPUs every attention block of the committed bundles runs as one fused op
-/// (`src/runtime/attention.rs`; the full-size network's speed depends on it): `enc_depth` in
+/// (`src/runtime/ops/attention.rs`; the full-size network's speed depends on it): `enc_depth` in
 /// the encoder, self- and cross-attention of both decoders (`4 x dec_depth`) in the decoder.
 /// Elsewhere (or with `POINTST3R_TRACT_MATMUL` / `POINTST3R_UNFUSED_ATTENTION` set) nothing is.
 #[test]
 fn every_attention_block_is_fused() {
-    use pointst3r::runtime::sgemm::Isa;
+    use pointst3r::runtime::kernels::sgemm::Isa;
     for name in [
         "pointst3r-small",
         "pointst3r-small-fp16",

@@ -5,8 +5,8 @@
 
 use std::path::Path;
 
-use pointst3r::runtime::int8linear::{int8_choices, Int8Kernel, Int8Policy};
-use pointst3r::runtime::{Bundle, LoadOptions, Network};
+use pointst3r::runtime::ops::int8linear::{int8_choices, Int8Kernel, Int8Policy};
+use pointst3r::{Bundle, LoadOptions, Network};
 
 #[test]
 fn kernels_are_measured_cached_and_forced() {
@@ -58,7 +58,7 @@ fn kernels_are_measured_cached_and_forced() {
         "Another CPU | x86_64 | tract 0.23.10 | pointst3r 0.1.0 kernels v1": {"1x2x3": "f32-dequantised"},
     });
     std::fs::write(&cache, seeded.to_string()).unwrap();
-    pointst3r::runtime::int8linear::forget_measurements();
+    pointst3r::runtime::ops::int8linear::forget_measurements();
     Network::load(&bundle).unwrap();
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&cache).unwrap()).unwrap();
@@ -69,7 +69,7 @@ fn kernels_are_measured_cached_and_forced() {
     // A corrupt cache file is replaced by a valid one (forgetting this process's results
     // first, so the load must measure again).
     std::fs::write(&cache, b"{ not json").unwrap();
-    pointst3r::runtime::int8linear::forget_measurements();
+    pointst3r::runtime::ops::int8linear::forget_measurements();
     let before = int8_choices().len();
     Network::load(&bundle).unwrap();
     let again = &int8_choices()[before..];
@@ -84,7 +84,7 @@ fn kernels_are_measured_cached_and_forced() {
     );
 
     // Next load (in a fresh process this is the path taken): read from the cache.
-    pointst3r::runtime::int8linear::forget_measurements();
+    pointst3r::runtime::ops::int8linear::forget_measurements();
     let before = int8_choices().len();
     Network::load(&bundle).unwrap();
     let cached = &int8_choices()[before..];
@@ -93,7 +93,7 @@ fn kernels_are_measured_cached_and_forced() {
         "{cached:?}"
     );
     // The same kernels as measured, layer by layer.
-    let k = |v: &[pointst3r::runtime::int8linear::Int8Choice]| {
+    let k = |v: &[pointst3r::runtime::ops::int8linear::Int8Choice]| {
         v.iter().map(|c| c.kernel).collect::<Vec<_>>()
     };
     assert_eq!(k(cached), k(again));

@@ -1,7 +1,7 @@
 //! Interrupted runs: a `synth` killed mid-write leaves no folder that looks complete (no
 //! `dataset.json`, which is written last), the readers refuse it, and a second run says what it
 //! found; a quantize folder without model.json is recognised the same way. Outputs are written
-//! atomically (`track_io::write_atomic*`, unit-tested there).
+//! atomically (`io::write_atomic*`, unit-tested in `src/io/atomic.rs`).
 
 use std::path::Path;
 use std::process::{Command, Stdio};

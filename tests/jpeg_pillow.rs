@@ -6,8 +6,8 @@
 
 use std::path::{Path, PathBuf};
 
-use pointst3r::imageio::{decode_rgb, read_rgb};
-use pointst3r::npz::NpzReader;
+use pointst3r::io::imageio::{decode_rgb, read_rgb};
+use pointst3r::io::npz::NpzReader;
 use pointst3r::runtime::resize::resize_lanczos_pil;
 
 fn root() -> PathBuf {

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use pointst3r::runtime::{Bundle, Network};
+use pointst3r::{Bundle, Network};
 
 fn rng(s: &mut u64) -> u64 {
     *s ^= *s << 13;
@@ -60,7 +60,7 @@ fn mutated_jpegs_never_panic() {
     ] {
         let orig = std::fs::read(dir.join(format!("{name}.jpg"))).unwrap();
         for _ in 0..iters(150) {
-            match pointst3r::imageio::decode_rgb(&mutate(&orig, &mut seed)) {
+            match pointst3r::io::imageio::decode_rgb(&mutate(&orig, &mut seed)) {
                 Ok(img) => {
                     assert!(img.width() > 0 && img.height() > 0);
                     ok += 1
@@ -84,7 +84,7 @@ fn mutated_query_files_never_panic() {
     let mut seed = 0x9e37_79b9_7f4a_7c15u64;
     for _ in 0..iters(150) * 4 {
         std::fs::write(&p, mutate(&orig, &mut seed)).unwrap();
-        if let Ok(q) = pointst3r::track_io::read_queries(&p, (512, 384)) {
+        if let Ok(q) = pointst3r::io::tracks::read_queries(&p, (512, 384)) {
             assert!(q
                 .iter()
                 .all(|q| (0.0..=512.0).contains(&q.x) && (0.0..=384.0).contains(&q.y)));

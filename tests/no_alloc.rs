@@ -7,7 +7,7 @@ use std::cell::Cell;
 use std::path::Path;
 use std::sync::Arc;
 
-use pointst3r::runtime::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
 
 struct Counting;
 

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use pointst3r::npz::{NpzReader, NpzWriter};
+use pointst3r::io::npz::{NpzReader, NpzWriter};
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/npz")

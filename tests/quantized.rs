@@ -4,7 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use pointst3r::runtime::{optimize, Bundle, Network, PairOutputs};
+use pointst3r::runtime::{optimize, PairOutputs};
+use pointst3r::{Bundle, Network};
 use pointst3r_quantize::{quantize_bundle, BundleOptions, Precision};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::konst::Const;
@@ -14,7 +15,7 @@ fn root() -> PathBuf {
 }
 
 fn clip_frame(i: usize) -> image::RgbImage {
-    pointst3r::imageio::read_rgb(&root().join(format!("assets/clip/{i:05}.jpg"))).unwrap()
+    pointst3r::io::imageio::read_rgb(&root().join(format!("assets/clip/{i:05}.jpg"))).unwrap()
 }
 
 fn pair(net: &Network) -> PairOutputs {
@@ -107,8 +108,8 @@ fn variants_stay_close_to_fp32() {
 /// The int8 bundle on the real pair with each SIMD kernel path forced (the default above
 /// measured and picked one per layer): every path holds the same bound.
 fn int8_paths_stay_close(b: &Bundle, base: &PairOutputs, c: usize, min_mean: f64) {
-    use pointst3r::runtime::i8gemm::I8Isa;
-    use pointst3r::runtime::int8linear::{Int8Kernel, Int8Policy};
+    use pointst3r::runtime::kernels::i8gemm::I8Isa;
+    use pointst3r::runtime::ops::int8linear::{Int8Kernel, Int8Policy};
     use pointst3r::runtime::LoadOptions;
     let mut kernels = vec![Int8Kernel::Tract, Int8Kernel::F32];
     kernels.extend(
@@ -145,8 +146,8 @@ fn plain_plan(path: &Path, shapes: &[Vec<usize>]) -> std::sync::Arc<TypedSimpleP
 /// on an AVX-512 machine too), as the dispatcher may pick any of them elsewhere.
 #[test]
 fn every_int8_kernel_path_matches_the_standard_graph() {
-    use pointst3r::runtime::i8gemm::I8Isa;
-    use pointst3r::runtime::int8linear::{Int8Kernel, Int8Policy};
+    use pointst3r::runtime::kernels::i8gemm::I8Isa;
+    use pointst3r::runtime::ops::int8linear::{Int8Kernel, Int8Policy};
     let tmp = tempfile::tempdir().unwrap();
     let b = quantized(Precision::Int8, tmp.path());
     let path = b.dir().join("encoder.onnx");

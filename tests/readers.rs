@@ -368,7 +368,7 @@ fn mutated_fixtures_never_panic() {
             exercise(&dst, *format);
             exercise(&dst, Format::Auto);
             // The parser alone, on bytes in memory.
-            let _ = pointst3r::pickle::parse(&data::Bytes::owned(b), &dst);
+            let _ = pointst3r::io::pickle::parse(&pointst3r::io::Bytes::owned(b), &dst);
         }
     }
 }
@@ -486,7 +486,7 @@ fn pointodyssey_sequences() {
 
 #[test]
 fn pointodyssey_wrong_shapes_and_truncation() {
-    use pointst3r::npz::NpzWriter;
+    use pointst3r::io::npz::NpzWriter;
     let dir = tempfile::tempdir().unwrap();
     let seq = dir.path().join("seq");
     let src = fixtures().join("np2/pointodyssey/seq_a");
@@ -626,7 +626,7 @@ fn detect_rejects_unknown_things() {
 
 #[test]
 fn frames_are_ranges_of_the_memory_map() {
-    use pointst3r::data::Bytes;
+    use pointst3r::io::Bytes;
     for proto in 3..=5 {
         let p = fixtures().join(format!("np2/tapvid/davis_p{proto}.pkl"));
         let v = open(&p, Format::TapvidPickle).video(0).unwrap();

@@ -3,10 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
-use pointst3r::npz::NpzReader;
+use pointst3r::io::npz::NpzReader;
 use std::sync::Arc;
 
-use pointst3r::runtime::{Bundle, ModelTracker, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, ModelTracker, Network, PointTracker, Query, TrackerOptions};
 
 fn golden() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models/golden")
@@ -173,7 +173,7 @@ fn streaming_equals_batch() {
         for i in 0..q.len() {
             for t in 0..images.len() {
                 let (a, b) = (batch.get(i, t), other.get(i, t));
-                let bits = |p: pointst3r::runtime::TrackPoint| {
+                let bits = |p: pointst3r::TrackPoint| {
                     [p.x, p.y, p.score, p.xyz[0], p.xyz[1], p.xyz[2]].map(f32::to_bits)
                 };
                 assert!(
@@ -222,7 +222,7 @@ fn history_bounds_the_track_buffer() {
         },
     )
     .unwrap();
-    let bits = |p: &pointst3r::runtime::TrackPoint| {
+    let bits = |p: &pointst3r::TrackPoint| {
         [p.x, p.y, p.score, p.xyz[0], p.xyz[1], p.xyz[2]].map(f32::to_bits)
     };
     for t in 0..frames {
@@ -329,7 +329,7 @@ fn tracker_rejects_bad_queries_and_frames() {
 /// as `2 j` (raster: `2 (j + 0.5)`): both conventions land on the same network pixels.
 #[test]
 fn pixel_conventions_map_to_the_same_network_pixels() {
-    use pointst3r::runtime::PixelConvention;
+    use pointst3r::PixelConvention;
     let bundle = Bundle::open(golden().join("tiny")).unwrap();
     let (images, q, _) = golden_video();
     let (w, h) = images[0].dimensions();
@@ -377,7 +377,7 @@ fn pixel_conventions_map_to_the_same_network_pixels() {
 /// the tracker's own convention left as it was.
 #[test]
 fn paper_protocol_runs_on_a_davis_pickle() {
-    use pointst3r::runtime::PixelConvention;
+    use pointst3r::PixelConvention;
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let ds = pointst3r::data::open(
         &root.join("tests/fixtures/np2/tapvid/davis_p4.pkl"),

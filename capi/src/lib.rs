@@ -18,8 +18,9 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use pointst3r::runtime::{bundle, Bundle, FrameView, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::runtime::{bundle, FrameView};
 use pointst3r::Error;
+use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
 
 /// A status code: 0 is success, anything else an error whose message [`pt3_last_error`] gives.
 pub type Pt3Status = c_int;
@@ -467,7 +468,7 @@ pub unsafe extern "C" fn pt3_image_read(
         unsafe { *rgb = std::ptr::null_mut() };
         // SAFETY: a NUL-terminated string or null.
         let p = unsafe { opt_str(path, "path") }?.ok_or_else(|| null("path"))?;
-        let img = pointst3r::imageio::read_rgb(std::path::Path::new(p))?;
+        let img = pointst3r::io::imageio::read_rgb(std::path::Path::new(p))?;
         let (w, h) = img.dimensions();
         let buf = img.into_raw().into_boxed_slice();
         // SAFETY: all three checked non-null; the buffer is freed by pt3_image_free with the

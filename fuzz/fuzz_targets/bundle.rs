@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use libfuzzer_sys::fuzz_target;
-use pointst3r::runtime::{bundle::sha256_file, Bundle, Network};
+use pointst3r::runtime::bundle::sha256_file;
+use pointst3r::{Bundle, Network};
 
 fn bundle_dir() -> &'static (PathBuf, Vec<u8>) {
     static DIR: OnceLock<(PathBuf, Vec<u8>)> = OnceLock::new();

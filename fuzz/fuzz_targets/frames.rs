@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use pointst3r::imageio::{decode_rgb, decoded_size};
+use pointst3r::io::imageio::{decode_rgb, decoded_size};
 
 fuzz_target!(|data: &[u8]| {
     let size = decoded_size(data);

@@ -3,8 +3,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use pointst3r::data::Bytes;
-use pointst3r::npz::{parse_npy, NpzReader};
+use pointst3r::io::Bytes;
+use pointst3r::io::npz::{parse_npy, NpzReader};
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(a) = parse_npy(Bytes::owned(data.to_vec())) {

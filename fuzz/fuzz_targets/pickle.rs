@@ -5,8 +5,8 @@
 use std::path::Path;
 
 use libfuzzer_sys::fuzz_target;
-use pointst3r::data::Bytes;
-use pointst3r::pickle;
+use pointst3r::io::Bytes;
+use pointst3r::io::pickle;
 
 fuzz_target!(|data: &[u8]| {
     let path = Path::new("fuzz.pkl");

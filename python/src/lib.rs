@@ -15,12 +15,11 @@ use pyo3::prelude::*;
 
 use pointst3r::data::{self, Format};
 use pointst3r::eval::{self, PredictionWriter, Shard};
-use pointst3r::frames::FrameSource;
+use pointst3r::io::frames::FrameSource;
 use pointst3r::metrics::{self, QueryMode};
-use pointst3r::runtime::{
-    bundle, Bundle, FrameView, ModelTracker, PointTracker, Query, TrackPoint, TrackerOptions,
-};
+use pointst3r::runtime::{bundle, FrameView};
 use pointst3r::Error;
+use pointst3r::{Bundle, ModelTracker, PointTracker, Query, TrackPoint, TrackerOptions};
 
 /// The library's error as the Python exception a Python user expects.
 fn py_err(e: Error) -> PyErr {

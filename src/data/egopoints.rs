@@ -19,7 +19,7 @@ use super::pointodyssey::{
 };
 use super::{Dataset, Format, Video};
 use crate::error::{Error, Result};
-use crate::npz::NpzReader;
+use crate::io::npz::NpzReader;
 
 /// An EgoPoints sequence or folder of sequences.
 pub struct EgoPoints {
@@ -88,7 +88,7 @@ fn dynamic(z: &mut NpzReader, n: usize) -> Result<Option<Vec<bool>>> {
     if a.shape.len() == 1 && vals.len() == n && vals.iter().all(|&v| v == 0.0 || v == 1.0) {
         return Ok(Some(vals.iter().map(|&v| v != 0.0).collect()));
     }
-    if a.shape.len() == 1 && a.dtype.kind != crate::npz::Kind::Float {
+    if a.shape.len() == 1 && a.dtype.kind != crate::io::npz::Kind::Float {
         // Indices of the dynamic tracks.
         let mut d = vec![false; n];
         for &v in &vals {

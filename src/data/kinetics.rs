@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use super::tapvid_pickle::{plain_video, records, tracks};
 use super::{Bytes, Dataset, Format, Frames, Video};
 use crate::error::{Error, Result};
-use crate::pickle::{self, Value};
+use crate::io::pickle::{self, Value};
 
 /// The half-pixel shift tapnet's `generate_tapvid.py` applies (and we undo).
 pub const KINETICS_SHIFT: f32 = 0.5;
@@ -119,7 +119,7 @@ pub(crate) fn jpeg_frames(path: &Path, field: &str, v: &Value) -> Result<Vec<Byt
 
 /// (width, height) of an encoded image, from its header.
 pub(crate) fn encoded_size(path: &Path, field: &str, img: &[u8]) -> Result<(u32, u32)> {
-    crate::imageio::decoded_size(img).map_err(|e| Error::field(path, field, e))
+    crate::io::imageio::decoded_size(img).map_err(|e| Error::field(path, field, e))
 }
 
 fn load_video(path: &Path, name: &str, rec: &Value) -> Result<Video> {

@@ -9,13 +9,12 @@
 //! (0, 0) is the top-left corner of the top-left pixel, so pixel (row i, column j) has its
 //! centre at (j + 0.5, i + 0.5). Normalised coordinates are these divided by (width, height).
 
-use std::ops::{Deref, Range};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use ndarray::{Array2, Array3};
 
 use crate::error::{Error, Result};
+use crate::io::Bytes;
 
 pub mod egopoints;
 pub mod kinetics;
@@ -23,48 +22,6 @@ pub mod pointodyssey;
 pub mod synth;
 pub mod tapvid3d;
 pub mod tapvid_pickle;
-
-/// A byte buffer that is either owned or a range of a shared memory map.
-#[derive(Clone)]
-pub enum Bytes {
-    Owned(Arc<Vec<u8>>),
-    Mapped {
-        map: Arc<memmap2::Mmap>,
-        range: Range<usize>,
-    },
-}
-
-impl Bytes {
-    pub fn owned(v: Vec<u8>) -> Self {
-        Bytes::Owned(Arc::new(v))
-    }
-}
-
-impl Deref for Bytes {
-    type Target = [u8];
-    fn deref(&self) -> &[u8] {
-        match self {
-            Bytes::Owned(v) => v,
-            Bytes::Mapped { map, range } => &map[range.clone()],
-        }
-    }
-}
-
-impl std::fmt::Debug for Bytes {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Bytes({} bytes)", self.len())
-    }
-}
-
-/// Memory-maps `path` read-only.
-pub fn map_file(path: &Path) -> Result<Arc<memmap2::Mmap>> {
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    // SAFETY: the map is read-only and private to this process. Another process truncating or
-    // rewriting the file while we read it would be undefined behaviour; datasets are inputs we
-    // only read, and the readers validate every offset against the map's length.
-    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
-    Ok(Arc::new(map))
-}
 
 /// The frames of one video, decoded on demand.
 #[derive(Clone, Debug)]
@@ -132,9 +89,9 @@ impl Frames {
                 image::RgbImage::from_raw(w, h, bytes.to_vec())
                     .ok_or_else(|| Error::field(source, "video", "frame data truncated"))?
             }
-            Frames::Encoded { images, .. } => crate::imageio::decode_rgb(&images[t])
+            Frames::Encoded { images, .. } => crate::io::imageio::decode_rgb(&images[t])
                 .map_err(|e| Error::field(source, format!("video[{t}]"), e))?,
-            Frames::Files { paths, .. } => crate::imageio::read_rgb(&paths[t])?,
+            Frames::Files { paths, .. } => crate::io::imageio::read_rgb(&paths[t])?,
         };
         if img.dimensions() != (w, h) {
             return Err(Error::field(
@@ -341,7 +298,7 @@ pub fn open(path: &Path, format: Format) -> Result<Box<dyn Dataset>> {
 
 /// Whether the `.npz` at `p` is a TAP-Vid-3D clip (has `tracks_XYZ`).
 fn is_tapvid3d_clip(p: &Path) -> bool {
-    crate::npz::NpzReader::open(p)
+    crate::io::npz::NpzReader::open(p)
         .map(|z| z.contains("tracks_XYZ") || z.contains("tracks_xyz"))
         .unwrap_or(false)
 }
@@ -360,8 +317,8 @@ pub fn detect(path: &Path) -> Result<Format> {
             return Ok(Format::Synth);
         }
         if ext(path, "pkl") || ext(path, "pickle") {
-            let v = crate::pickle::load(path)?;
-            return Ok(if crate::pickle::looks_like_kinetics(&v) {
+            let v = crate::io::pickle::load(path)?;
+            return Ok(if crate::io::pickle::looks_like_kinetics(&v) {
                 Format::Kinetics
             } else {
                 Format::TapvidPickle
@@ -408,7 +365,7 @@ pub fn detect(path: &Path) -> Result<Format> {
         }
     }
     if let Some(p) = entries.iter().find(|p| ext(p, "pkl") && p.is_file()) {
-        if crate::pickle::looks_like_kinetics(&crate::pickle::load(p)?) {
+        if crate::io::pickle::looks_like_kinetics(&crate::io::pickle::load(p)?) {
             return Ok(Format::Kinetics);
         }
         return Err(Error::format(

@@ -13,7 +13,7 @@ use ndarray::{Array2, Array3, ArrayD, Axis, Ix3};
 
 use super::{Dataset, Format, Frames, PointsFrame, Video};
 use crate::error::{Error, Result};
-use crate::npz::{Kind, NpzReader};
+use crate::io::npz::{Kind, NpzReader};
 
 /// The sequence folders under `root` that hold `anno_name`, sorted; `root` itself if it does.
 pub(crate) fn seq_folders(root: &Path, anno_name: &str) -> Result<Vec<PathBuf>> {

@@ -12,7 +12,7 @@ use ndarray::{Array2, Array3, ArrayD, Ix2, Ix3};
 
 use super::{Dataset, Format, Frames, PointsFrame, Video};
 use crate::error::{Error, Result};
-use crate::npz::NpzReader;
+use crate::io::npz::NpzReader;
 
 /// The format name in `dataset.json`.
 const FORMAT_NAME: &str = "pointst3r-synth";

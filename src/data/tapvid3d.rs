@@ -14,7 +14,7 @@ use super::kinetics::encoded_size;
 use super::pointodyssey::{check_shape, matrices, read_mask, tn_to_nt, tn_to_nt_mask};
 use super::{Dataset, Format, Frames, PointsFrame, Video};
 use crate::error::{Error, Result};
-use crate::npz::NpzReader;
+use crate::io::npz::NpzReader;
 
 /// A TAP-Vid-3D clip or folder of clips.
 pub struct TapVid3d {

@@ -13,7 +13,7 @@ use ndarray::{Array2, Array3};
 
 use super::{Dataset, Format, Frames, Video};
 use crate::error::{Error, Result};
-use crate::pickle::{self, NdArray, Value};
+use crate::io::pickle::{self, NdArray, Value};
 
 /// A dataset read from one TAP-Vid pickle (DAVIS / RGB-Stacking / RoboTAP).
 pub struct TapvidPickle {
@@ -204,7 +204,7 @@ fn load_video(path: &Path, name: &str, rec: &Value) -> Result<Video> {
         None => {
             // A Fortran-ordered video: reorder once into memory.
             let vals = v.to_f32(path, &field)?;
-            super::Bytes::owned(vals.into_iter().map(|x| x as u8).collect())
+            crate::io::Bytes::owned(vals.into_iter().map(|x| x as u8).collect())
         }
     };
     let frames = Frames::Raw {

@@ -24,6 +24,7 @@
 //! [`MergedPredictions`] then scores any set of files that together hold every video exactly
 //! once (missing, duplicated and unknown videos are refused, by name).
 
+mod model;
 pub mod pointst3r;
 
 use std::collections::BTreeMap;
@@ -34,8 +35,8 @@ use serde::Serialize;
 
 use crate::data::{Dataset, Video};
 use crate::error::{Error, Result};
+use crate::io::npz::{NpzReader, NpzWriter};
 use crate::metrics::{self, Metrics, QueryMode, QuerySet, EVAL_RESOLUTION};
-use crate::npz::{NpzReader, NpzWriter};
 
 /// What a tracker predicts for a video's queries, in pixels of the stored frames.
 #[derive(Clone, Debug)]
@@ -716,7 +717,8 @@ impl Report {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::{Bytes, Frames};
+    use crate::data::Frames;
+    use crate::io::Bytes;
 
     fn video(tracks: Vec<f32>, occluded: Vec<bool>, n: usize, t: usize) -> Video {
         Video {

@@ -32,7 +32,7 @@ use crate::data::{Dataset, Video};
 use crate::error::{Error, Result};
 use crate::metrics::tapvid::TAPVID_THRESHOLDS;
 use crate::metrics::EVAL_RESOLUTION;
-use crate::runtime::{ModelTracker, PixelConvention, Query};
+use crate::tracker::{ModelTracker, PixelConvention, Query};
 
 /// The paper's metrics for one video (or their mean), x100.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
@@ -360,7 +360,8 @@ impl PaperReport {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::{Bytes, Frames};
+    use crate::data::Frames;
+    use crate::io::Bytes;
 
     /// A `w x h` video of `t` black frames with the given raster tracks and occlusion.
     fn video(w: u32, h: u32, tracks: Vec<f32>, occluded: Vec<bool>, n: usize, t: usize) -> Video {

@@ -1,26 +1,20 @@
-//! The runtime: model bundles, the network's graphs under tract, and the tracker.
+//! The runtime: model bundles, the network's graphs under tract, the graph optimisation
+//! passes, verification, resizing and CPU detection; our compute kernels ([`kernels`]) and the
+//! tract operators that wrap them ([`ops`]).
 
-pub mod attention;
 pub mod bundle;
 pub mod cpu;
-pub mod i8gemm;
-pub mod int8linear;
+pub mod kernels;
 pub mod net;
+pub mod ops;
 pub mod optimize;
-pub mod qops;
 pub mod resize;
-pub mod sgemm;
-pub mod tracker;
 pub mod verified;
 
 pub use bundle::Bundle;
 pub use net::{
     Frame, FrameView, LoadOptions, Network, PairOutputs, PointmapOutputs, Session, Tokens,
 };
-pub use tracker::{
-    ModelTracker, PixelConvention, PointTracker, Query, TrackPoint, TrackerOptions, Tracks,
-};
-
 /// A per-user cache file: `$<var>` if set (`off`: none), else
 /// `$XDG_CACHE_HOME/pointst3r/<name>`, else `~/.cache/pointst3r/<name>`.
 pub(crate) fn user_cache_file(var: &str, name: &str) -> Option<std::path::PathBuf> {

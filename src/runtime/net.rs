@@ -68,7 +68,7 @@ pub struct LoadOptions {
     /// Also load the pointmap graph (3D output).
     pub pointmap: bool,
     /// How each int8 layer's kernel is chosen (int8 bundles; see `int8linear`).
-    pub int8_kernel: super::int8linear::Int8Policy,
+    pub int8_kernel: super::ops::int8linear::Int8Policy,
 }
 
 /// The decoder's outputs for one pair: those the runtime reads (see [`Network::load_with`]),
@@ -179,7 +179,7 @@ fn load_plan(
     path: &Path,
     inputs: &[Vec<usize>],
     outputs: Option<&[&str]>,
-    int8: super::int8linear::Int8Policy,
+    int8: super::ops::int8linear::Int8Policy,
 ) -> Result<Plan> {
     tract_settings();
     let mut phases = super::optimize::LoadPhases::new(path.file_name().map_or_else(

@@ -11,7 +11,7 @@ use std::collections::HashMap;
 
 use tract_onnx::prelude::*;
 
-use super::int8linear::Int8Policy;
+use super::ops::int8linear::Int8Policy;
 use tract_onnx::tract_core::ops::konst::Const;
 use tract_onnx::tract_core::ops::source::TypedSource;
 use tract_onnx::tract_core::prelude::tract_data::TooEarly;
@@ -178,11 +178,11 @@ pub fn optimize_timed(
     // the int8 patterns below see their constant operands.
     fold_constants(&mut model)?;
     phases.lap("fold");
-    if super::qops::fuse_dynquant(&mut model)? > 0 {
-        super::qops::fuse_rescale(&mut model)?;
+    if super::ops::qops::fuse_dynquant(&mut model)? > 0 {
+        super::ops::qops::fuse_rescale(&mut model)?;
         phases.lap("int8 fusions");
         // Each int8 layer to the kernel measured fastest here (ours, tract's, or f32).
-        super::int8linear::swap_int8_layers(&mut model, int8)?;
+        super::ops::int8linear::swap_int8_layers(&mut model, int8)?;
         phases.lap("int8 kernels (choice, packing)");
     }
     model.declutter()?;
@@ -190,8 +190,8 @@ pub fn optimize_timed(
         model.declutter()?;
     }
     phases.lap("declutter");
-    super::sgemm::swap_matmuls(&mut model)?;
-    super::attention::fuse_attention(&mut model)?;
+    super::ops::matmul::swap_matmuls(&mut model)?;
+    super::ops::attention::fuse_attention(&mut model)?;
     phases.lap("f32 matmul and attention swaps");
     model.optimize()?;
     fold_constants(&mut model)?;

@@ -366,7 +366,7 @@ pub fn write_video(v: &SynthVideo, dir: &Path) -> Result<()> {
     let (h, w) = (v.depth.shape()[1], v.depth.shape()[2]);
     let k = v.num_objects();
     let path = dir.join("annotations.npz");
-    let mut z = crate::npz::NpzWriter::create(&path)?;
+    let mut z = crate::io::npz::NpzWriter::create(&path)?;
     z.add("tracks_2d", &[n, nt, 2], &flat(&v.tracks_2d))?;
     z.add("tracks_3d", &[n, nt, 3], &flat(&v.tracks_3d))?;
     z.add("occluded", &[n, nt], &flat(&v.occluded))?;

@@ -471,7 +471,7 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// A random square crop of a photograph, resized to the texture size.
 pub fn photo(rng: &mut Rng, path: &Path) -> Result<Texture> {
-    let img = crate::imageio::read_rgb(path)?;
+    let img = crate::io::imageio::read_rgb(path)?;
     let (w, h) = img.dimensions();
     if w < 8 || h < 8 {
         return Err(Error::format(

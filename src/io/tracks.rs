@@ -12,14 +12,77 @@
 //! * `.npz`: `queries` f32 `[n, 3]` (t, x, y), `tracks` f32 `[n, T, 2]`, `visible` bool
 //!   `[n, T]`, `scores` f32 `[n, T]` (plus `xyz` f32 `[n, T, 3]`).
 
-use std::io::Write;
 use std::path::Path;
 
 use serde::Serialize;
 
+use super::atomic::write_atomic;
+use super::npz::NpzWriter;
 use crate::error::{Error, Result};
-use crate::npz::NpzWriter;
-use crate::runtime::{Query, Tracks};
+
+/// A point to track: frame index `t` and (x, y) in raster pixels of that frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Query {
+    pub t: usize,
+    pub x: f32,
+    pub y: f32,
+}
+
+/// One query in one frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrackPoint {
+    /// Position, raster pixels of the original frame.
+    pub x: f32,
+    pub y: f32,
+    /// The visibility head's call (sigmoid(logit) > 0.5).
+    pub visible: bool,
+    /// Cosine similarity of the match (1 in the query frame).
+    pub score: f32,
+    /// 3D position in the query frame's camera (NaN unless 3D is on).
+    pub xyz: [f32; 3],
+}
+
+impl TrackPoint {
+    /// Not computed yet (the query's frame has not arrived).
+    pub const PENDING: TrackPoint = TrackPoint {
+        x: f32::NAN,
+        y: f32::NAN,
+        visible: false,
+        score: f32::NAN,
+        xyz: [f32::NAN; 3],
+    };
+
+    /// Whether this point has been computed.
+    pub fn is_pending(&self) -> bool {
+        self.x.is_nan()
+    }
+}
+
+/// Finished tracks: `[frames, queries]` points.
+#[derive(Clone, Debug)]
+pub struct Tracks {
+    n: usize,
+    frames: usize,
+    points: Vec<TrackPoint>,
+}
+
+impl Tracks {
+    /// `points` holds `[frames, n]` points, frame-major.
+    pub(crate) fn from_points(n: usize, frames: usize, points: Vec<TrackPoint>) -> Self {
+        debug_assert_eq!(points.len(), n * frames);
+        Tracks { n, frames, points }
+    }
+    pub fn num_queries(&self) -> usize {
+        self.n
+    }
+    pub fn num_frames(&self) -> usize {
+        self.frames
+    }
+    /// Query `i` in frame `t`.
+    pub fn get(&self, i: usize, t: usize) -> TrackPoint {
+        self.points[t * self.n + i]
+    }
+}
 
 /// Reads queries from a CSV of `t,x,y` rows (a header row is allowed; `#` starts a comment).
 /// Every query is checked against the frame size (0 <= x <= width, 0 <= y <= height).
@@ -226,71 +289,9 @@ pub fn write_tracks(
     }
 }
 
-/// Writes `bytes` to `path` atomically ([`write_atomic_with`]).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_atomic_with(path, |tmp| {
-        let mut f = std::fs::File::create(tmp).map_err(|e| Error::io(tmp, e))?;
-        f.write_all(bytes).map_err(|e| Error::io(tmp, e))?;
-        f.sync_all().map_err(|e| Error::io(tmp, e))
-    })
-}
-
-/// Writes `path` atomically: `write` fills `<path>.partial` (any writer that takes a path),
-/// which is then synced and renamed over `path`. An interrupted or failed write leaves `path`
-/// as it was (absent or the old file) and never a half-written file under its name; a failed
-/// write removes its `.partial`.
-pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = std::path::PathBuf::from(tmp);
-    let done = write(&tmp).and_then(|()| {
-        std::fs::File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(|e| Error::io(&tmp, e))
-    });
-    if let Err(e) = done {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
-
-/// Saves `img` as PNG at `path`, atomically.
-pub fn save_png_atomic(img: &image::RgbImage, path: &Path) -> Result<()> {
-    write_atomic_with(path, |tmp| {
-        img.save_with_format(tmp, image::ImageFormat::Png)
-            .map_err(|e| Error::format(tmp, format!("cannot write PNG: {e}")))
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn atomic_writes_leave_no_partial_file() {
-        let d = tempfile::tempdir().unwrap();
-        let p = d.path().join("out.json");
-        write_atomic(&p, b"one").unwrap();
-        write_atomic(&p, b"two").unwrap();
-        assert_eq!(std::fs::read(&p).unwrap(), b"two");
-        // A writer that fails half-way: the old file stays, no .partial is left.
-        let e = write_atomic_with(&p, |tmp| {
-            std::fs::write(tmp, b"half").unwrap();
-            Err(Error::Invalid("disk full".into()))
-        });
-        assert!(e.is_err());
-        assert_eq!(std::fs::read(&p).unwrap(), b"two");
-        let names: Vec<_> = std::fs::read_dir(d.path())
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
-        assert_eq!(names, ["out.json"]);
-        let img = image::RgbImage::from_pixel(3, 2, image::Rgb([1, 2, 3]));
-        let png = d.path().join("a.png");
-        save_png_atomic(&img, &png).unwrap();
-        assert_eq!(image::open(&png).unwrap().to_rgb8(), img);
-    }
 
     #[test]
     fn parses_queries_with_header_and_comments() {

@@ -14,8 +14,8 @@ use std::sync::Arc;
 
 use ndarray::{ArrayD, IxDyn, ShapeBuilder};
 
-use crate::data::{map_file, Bytes};
 use crate::error::{Error, Result};
+use crate::io::{map_file, Bytes};
 
 /// The element type of a `.npy` array.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

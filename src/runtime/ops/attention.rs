@@ -8,7 +8,7 @@
 //! [`ROWS`] query rows computes the scores, scales them, softmaxes each row and multiplies by
 //! `V` while the block (`ROWS x tokens`, 344 KB at 768 tokens) stays in L2.
 //!
-//! The softmax is ours ([`softmax_rows`]): one pass for the row's maximum of the scaled
+//! The softmax is ours ([`softmax_rows`](crate::runtime::kernels::softmax::softmax_rows)): one pass for the row's maximum of the scaled
 //! scores, one that writes `exp(scale * x - max)` in place and sums it (AVX-512, 16 lanes;
 //! tract's x86 softmax kernels are 8-lane AVX2 and take four passes with the scale), and the
 //! division by the sum is applied to the `A V` output row (64 values) instead of the scores
@@ -17,7 +17,7 @@
 //! bit for bit.
 //!
 //! [`fuse_attention`] finds the chain `StridedMatMul (Q K^T) -> [Mul by a scalar constant] ->
-//! Softmax (last axis) -> StridedMatMul (A V)` that [`swap_matmuls`](super::sgemm::swap_matmuls)
+//! Softmax (last axis) -> StridedMatMul (A V)` that [`swap_matmuls`](super::matmul::swap_matmuls)
 //! leaves and swaps it for one node. `POINTST3R_UNFUSED_ATTENTION=1` keeps the chain
 //! (comparisons).
 
@@ -28,7 +28,9 @@ use tract_onnx::tract_core::ops::math::Mul;
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
-use super::sgemm::{sgemm, Isa, Mat, PackedB, Plan, StridedMatMul};
+use super::matmul::{Plan, StridedMatMul};
+use crate::runtime::kernels::sgemm::{sgemm, Isa, Mat, PackedB};
+use crate::runtime::kernels::softmax::softmax_rows;
 
 /// Query rows per block.
 pub const ROWS: usize = 112;
@@ -158,137 +160,7 @@ impl EvalOp for FusedAttention {
     }
 }
 
-/// `exp` on `x <= 0` (clamped below at [`EXP_FLOOR`], where it is still a normal float):
-/// Cody-Waite reduction by ln 2 and a degree-5 polynomial on the remainder.
-const LOG2E: f32 = std::f32::consts::LOG2_E;
-const LN2_HI: f32 = 0.693_145_75;
-const LN2_LO: f32 = 1.428_606_8e-6;
-const EXP_POLY: [f32; 6] = [
-    8.297_654e-3,
-    4.191_538_2e-2,
-    1.666_757_5e-1,
-    4.999_889_5e-1,
-    9.999_997e-1,
-    1.000_000_1,
-];
-const EXP_FLOOR: f32 = -87.0;
-/// Lanes of the vector kernel (the scalar reference sums in the same 16 lanes).
-const LANES: usize = 16;
-
 /// The scalar reference of the vector `exp`, operation for operation.
-fn exp_scalar(x: f32) -> f32 {
-    let x = x.max(EXP_FLOOR);
-    let kf = (x * LOG2E).round_ties_even();
-    let r = (-kf).mul_add(LN2_HI, x);
-    let r = (-kf).mul_add(LN2_LO, r);
-    let q = EXP_POLY[1..]
-        .iter()
-        .fold(EXP_POLY[0], |q, &c| q.mul_add(r, c));
-    q * 2f32.powi(kf as i32)
-}
-
-/// Softmax of `scale * x` along each `n`-long row of `block`, unnormalised: each row becomes
-/// `exp(scale * x - max)` and `inv[row]` gets the reciprocal of its sum.
-fn softmax_rows(isa: Isa, block: &mut [f32], n: usize, scale: f32, inv: &mut [f32]) {
-    assert_eq!(
-        block.len(),
-        n * inv.len(),
-        "softmax_rows: block is not rows x n"
-    );
-    for (row, inv) in block.chunks_exact_mut(n).zip(inv.iter_mut()) {
-        let sum = match isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Isa::Avx512` is only set where AVX-512F was detected (sgemm's
-            // `swap_matmuls`, and tests that check `Isa::detect` first).
-            Isa::Avx512 => unsafe { softmax512::row(row, scale) },
-            _ => softmax_row_scalar(row, scale),
-        };
-        *inv = sum.recip();
-    }
-}
-
-/// The scalar reference of one row: the maximum, then `exp` written back and summed in 16
-/// lane sums (element i into lane i % 16), added up lane by lane.
-fn softmax_row_scalar(row: &mut [f32], scale: f32) -> f32 {
-    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x * scale));
-    let mut lanes = [0f32; LANES];
-    for (i, x) in row.iter_mut().enumerate() {
-        *x = exp_scalar(*x * scale - max);
-        lanes[i % LANES] += *x;
-    }
-    lanes.iter().fold(0.0, |s, &l| s + l)
-}
-
-#[cfg(target_arch = "x86_64")]
-mod softmax512 {
-    use super::{EXP_FLOOR, EXP_POLY, LANES, LN2_HI, LN2_LO, LOG2E};
-    use std::arch::x86_64::*;
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn exp16(x: __m512) -> __m512 {
-        let x = _mm512_max_ps(x, _mm512_set1_ps(EXP_FLOOR));
-        let kf = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-            _mm512_mul_ps(x, _mm512_set1_ps(LOG2E)),
-        );
-        let r = _mm512_fnmadd_ps(kf, _mm512_set1_ps(LN2_HI), x);
-        let r = _mm512_fnmadd_ps(kf, _mm512_set1_ps(LN2_LO), r);
-        let mut q = _mm512_set1_ps(EXP_POLY[0]);
-        for &c in &EXP_POLY[1..] {
-            q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(c));
-        }
-        _mm512_scalef_ps(q, kf)
-    }
-
-    /// One row of [`super::softmax_row_scalar`], 16 lanes at a time (masked tail).
-    ///
-    /// # Safety
-    /// AVX-512F must be available.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn row(row: &mut [f32], scale: f32) -> f32 {
-        let n = row.len();
-        let p = row.as_mut_ptr();
-        let vs = _mm512_set1_ps(scale);
-        let tail = n % LANES;
-        let tmask: __mmask16 = ((1u32 << tail) - 1) as u16;
-        let full = n - tail;
-        let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
-        let mut i = 0;
-        // SAFETY (every raw access below): i + 16 <= full <= n for the full vectors; the
-        // tail's masked lanes are neither read nor written.
-        while i < full {
-            let x = unsafe { _mm512_loadu_ps(p.add(i)) };
-            vmax = _mm512_max_ps(vmax, _mm512_mul_ps(x, vs));
-            i += LANES;
-        }
-        if tail > 0 {
-            let x = unsafe { _mm512_maskz_loadu_ps(tmask, p.add(full)) };
-            let y = _mm512_mul_ps(x, vs);
-            vmax = _mm512_mask_max_ps(vmax, tmask, vmax, y);
-        }
-        let max = _mm512_reduce_max_ps(vmax);
-        let vm = _mm512_set1_ps(max);
-        let mut acc = _mm512_setzero_ps();
-        i = 0;
-        while i < full {
-            let x = unsafe { _mm512_loadu_ps(p.add(i)) };
-            let e = exp16(_mm512_sub_ps(_mm512_mul_ps(x, vs), vm));
-            unsafe { _mm512_storeu_ps(p.add(i), e) };
-            acc = _mm512_add_ps(acc, e);
-            i += LANES;
-        }
-        if tail > 0 {
-            let x = unsafe { _mm512_maskz_loadu_ps(tmask, p.add(full)) };
-            let e = exp16(_mm512_sub_ps(_mm512_mul_ps(x, vs), vm));
-            unsafe { _mm512_mask_storeu_ps(p.add(full), tmask, e) };
-            acc = _mm512_mask_add_ps(acc, tmask, acc, e);
-        }
-        let mut lanes = [0f32; LANES];
-        // SAFETY: `lanes` holds 16 floats.
-        unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
-        lanes.iter().fold(0.0, |s, &l| s + l)
-    }
-}
 
 impl TypedOp for FusedAttention {
     as_op!();
@@ -422,7 +294,7 @@ fn chain(
 }
 
 /// Swaps every attention chain (see the module doc) for a [`FusedAttention`]. Run after
-/// [`swap_matmuls`](super::sgemm::swap_matmuls), before codegen. Returns how many were fused.
+/// [`swap_matmuls`](super::matmul::swap_matmuls), before codegen. Returns how many were fused.
 pub fn fuse_attention(model: &mut TypedModel) -> TractResult<usize> {
     if std::env::var_os("POINTST3R_UNFUSED_ATTENTION").is_some_and(|v| v != "0") {
         return Ok(0);
@@ -452,7 +324,7 @@ pub fn fuse_attention(model: &mut TypedModel) -> TractResult<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::runtime::sgemm::swap_matmuls;
+    use crate::runtime::ops::matmul::swap_matmuls;
     use tract_onnx::tract_core::axes::AxesMapping;
     use tract_onnx::tract_core::ops::einsum::EinSum;
     use tract_onnx::tract_core::ops::math;
@@ -610,57 +482,6 @@ mod tests {
             assert!(t < 2e-6, "case {i}: {t} from tract");
         }
         Ok(())
-    }
-
-    #[test]
-    fn exp_is_accurate() {
-        let mut worst = 0f64;
-        for i in 0..=870_000 {
-            let x = -(i as f32) * 1e-4;
-            let want = (x as f64).exp();
-            let got = exp_scalar(x) as f64;
-            worst = worst.max((got - want).abs() / want);
-        }
-        assert!(worst < 4e-7, "relative error {worst}");
-        // Below the floor: exp(-87), not zero, not a denormal.
-        assert_eq!(exp_scalar(-1000.0), exp_scalar(EXP_FLOOR));
-        assert!(exp_scalar(f32::NEG_INFINITY).is_normal());
-    }
-
-    #[test]
-    fn softmax_avx512_matches_scalar() {
-        if Isa::detect() != Isa::Avx512 {
-            eprintln!("no AVX-512 here: nothing to compare");
-            return;
-        }
-        for &n in &[1usize, 7, 15, 16, 17, 130, 768] {
-            for &scale in &[0.125f32, 1.0, -0.5] {
-                let rows = 3;
-                // Spreads wide enough that exp's floor is reached.
-                let x: Vec<f32> = noise(rows * n, n as u64).iter().map(|v| v * 60.0).collect();
-                let (mut a, mut b) = (x.clone(), x.clone());
-                let (mut ia, mut ib) = ([0f32; 3], [0f32; 3]);
-                softmax_rows(Isa::Avx512, &mut a, n, scale, &mut ia);
-                softmax_rows(Isa::Scalar, &mut b, n, scale, &mut ib);
-                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(bits(&a), bits(&b), "n {n} scale {scale}: exp differs");
-                assert_eq!(bits(&ia), bits(&ib), "n {n} scale {scale}: sums differ");
-                // And it is a softmax: rows sum to one once scaled, against f64.
-                for (r, row) in a.chunks(n).enumerate() {
-                    let xs = &x[r * n..(r + 1) * n];
-                    let m = xs
-                        .iter()
-                        .map(|&v| (v * scale) as f64)
-                        .fold(f64::MIN, f64::max);
-                    let z: f64 = xs.iter().map(|&v| ((v * scale) as f64 - m).exp()).sum();
-                    for (&p, &v) in row.iter().zip(xs) {
-                        let want = ((v * scale) as f64 - m).exp() / z;
-                        let got = p as f64 * ia[r] as f64;
-                        assert!((got - want).abs() < 1e-6, "n {n}: {got} vs {want}");
-                    }
-                }
-            }
-        }
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! can run it, and which is fastest depends on the CPU:
 //!
 //! - [`Int8Kernel::Ours`]: [`Int8Linear`], one op: the same activation quantisation, our
-//!   `vpmaddubsw` product ([`super::i8gemm`], 7-bit weights) and the rescale fused;
+//!   `vpmaddubsw` product ([`crate::runtime::kernels::i8gemm`], 7-bit weights) and the rescale fused;
 //! - [`Int8Kernel::Tract`]: the graph as it is (tract's int8 kernels: fast with VNNI / AMX,
 //!   `avx2_mmm_i32_8x8` without);
 //! - [`Int8Kernel::F32`]: the layer in f32 on the dequantised weights `w8 * wscale` (our
@@ -18,7 +18,7 @@
 //! `~/.cache/pointst3r/int8-kernels.json`; `off` keeps it in memory only), keyed by the CPU's
 //! model name and features, tract's version and this crate's. `POINTST3R_INT8_KERNEL`
 //! (`ours`, `avx512bw`, `avx2`, `scalar`, `tract`, `f32`, or `measure`, the default) forces
-//! one for every layer; [`super::LoadOptions::int8_kernel`] does the same per load (tests).
+//! one for every layer; [`crate::runtime::LoadOptions::int8_kernel`] does the same per load (tests).
 //! What was chosen, and the timings behind it, is kept for `pointst3r info`
 //! ([`int8_choices`]).
 
@@ -32,8 +32,8 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
-use super::i8gemm::{gemm_packed, quantize_pack, I8Isa, PackedI8};
 use super::qops::{DynQuant, Rescale};
+use crate::runtime::kernels::i8gemm::{gemm_packed, quantize_pack, I8Isa, PackedI8};
 
 /// The code that runs one int8 layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -491,7 +491,7 @@ fn time_candidate(layer: &Layer, kernel: Int8Kernel, rows: usize, best: f64) -> 
     let y = layer.wire(&mut m, x, kernel, None)?;
     m.select_output_outlets(&[y])?;
     m.declutter()?;
-    super::sgemm::swap_matmuls(&mut m)?;
+    super::matmul::swap_matmuls(&mut m)?;
     m.optimize()?;
     let plan = m.into_runnable()?;
     let len: usize = shape.iter().product();
@@ -529,7 +529,7 @@ fn candidates() -> Vec<Int8Kernel> {
 }
 
 fn cache_path() -> Option<PathBuf> {
-    super::user_cache_file("POINTST3R_KERNEL_CACHE", "int8-kernels.json")
+    crate::runtime::user_cache_file("POINTST3R_KERNEL_CACHE", "int8-kernels.json")
 }
 
 /// Bumped whenever a kernel of ours changes speed: older measurements are then ignored.
@@ -538,12 +538,12 @@ const KERNELS_VERSION: u32 = 1;
 /// What the cache is keyed by: a measurement holds for this CPU model and features, this
 /// tract and this crate's kernels (whose speed it timed).
 fn cpu_key() -> String {
-    let f = super::cpu::CpuFeatures::detect();
+    let f = crate::runtime::cpu::CpuFeatures::detect();
     format!(
         "{} | {} | tract {} | pointst3r {} kernels v{KERNELS_VERSION}",
-        super::cpu::cpu_name(),
+        crate::runtime::cpu::cpu_name(),
         f.summary(),
-        super::cpu::TRACT_VERSION,
+        crate::runtime::cpu::TRACT_VERSION,
         env!("CARGO_PKG_VERSION")
     )
 }

@@ -28,7 +28,7 @@ fn is_image(p: &Path) -> bool {
 }
 
 fn read_image(p: &Path) -> Result<RgbImage> {
-    crate::imageio::read_rgb(p)
+    crate::io::imageio::read_rgb(p)
 }
 
 fn ffmpeg_missing(tool: &str, path: &Path, e: std::io::Error) -> Error {

@@ -345,7 +345,7 @@ pub fn quantize_pack(
     let mut q = vec![0i8; x.len()];
     scales.clear();
     scales.resize(if per_token { m } else { 1 }, 0.0);
-    super::qops::quantize_rows(x, &mut q, k.max(1), per_token, scales);
+    super::quant::quantize_rows(x, &mut q, k.max(1), per_token, scales);
     pack_rows(isa, &q, m, k, out);
 }
 
@@ -413,7 +413,7 @@ mod x86 {
         scales: &mut Vec<f32>,
         out: &mut Vec<u8>,
     ) {
-        use super::super::qops::ROUND_MAGIC;
+        use super::super::quant::ROUND_MAGIC;
         let (mr, kq) = (isa.mr(), k.div_ceil(4));
         assert_eq!(x.len(), m * k);
         // `max |v|` as the scalar reference folds it: a NaN never wins (the running
@@ -735,7 +735,9 @@ mod tests {
                 for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
                     let mut q = vec![0i8; m * k];
                     let mut s1 = vec![0f32; if per_token { m } else { 1 }];
-                    crate::runtime::qops::quantize_rows(&x, &mut q, k, per_token, &mut s1);
+                    crate::runtime::kernels::quant::quantize_rows(
+                        &x, &mut q, k, per_token, &mut s1,
+                    );
                     let mut p1 = Vec::new();
                     pack_rows(isa, &q, m, k, &mut p1);
                     let (mut s2, mut p2) = (Vec::new(), Vec::new());

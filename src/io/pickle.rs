@@ -23,8 +23,8 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use crate::data::{map_file, Bytes};
 use crate::error::{Error, Result};
+use crate::io::{map_file, Bytes};
 
 /// A value read from a pickle.
 #[derive(Clone, Debug)]

@@ -1,0 +1,153 @@
+//! `pointst3r info`: the CPU's features, the kernels chosen for a bundle, its precision per layer.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use pointst3r::{Bundle, Network};
+
+use super::{cpu_name, default_model};
+
+#[derive(Args)]
+pub struct InfoArgs {
+    /// Model bundle (default: the committed default model at --precision).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Which committed variant of the default model (without --model).
+    #[arg(long, value_parser = ["fp32", "fp16", "int8"], conflicts_with = "model")]
+    precision: Option<String>,
+    /// List every weighted layer with its precision.
+    #[arg(long)]
+    layers: bool,
+}
+
+pub fn cmd_info(a: InfoArgs) -> Result<()> {
+    use pointst3r::runtime::cpu::CpuFeatures;
+    let cpu = CpuFeatures::detect();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    println!("CPU: {} ({cores} logical cores)", cpu_name());
+    println!("features: {}", cpu.summary());
+    println!(
+        "int8 matmul kernels: tract's {}; ours ({}) {}",
+        if cpu.int8_fast() {
+            "fast here (VNNI / AMX / dot product)"
+        } else {
+            "slow here (no VNNI / AMX / dot product)"
+        },
+        pointst3r::runtime::kernels::i8gemm::I8Isa::detect().name(),
+        if cpu.int8_ours() {
+            "available"
+        } else {
+            "not available (no AVX2 / AVX-512BW)"
+        }
+    );
+    let dir = match &a.model {
+        Some(m) => m.clone(),
+        None => default_model(a.precision.as_deref())?,
+    };
+    let bundle = Bundle::open(&dir).with_context(|| format!("opening {}", dir.display()))?;
+    let m = bundle.manifest();
+    let bytes: u64 = m.files.values().map(|f| f.bytes).sum();
+    println!(
+        "\nbundle: {} ({}), precision {}, {:.1} MB on disk, input {}x{}",
+        m.name,
+        dir.display(),
+        m.precision,
+        bytes as f64 / 1e6,
+        m.input.width,
+        m.input.height
+    );
+    let text = std::fs::read_to_string(bundle.manifest_path())?;
+    let json: serde_json::Value = serde_json::from_str(&text)?;
+    let layers = &json["quantization"]["layers"];
+    let net = Network::load_with(
+        &bundle,
+        pointst3r::runtime::LoadOptions {
+            pointmap: m.graphs.contains_key("pointmap"),
+            ..Default::default()
+        },
+    )
+    .with_context(|| format!("loading {}", dir.display()))?;
+    for (graph, kernels) in net.kernels() {
+        let mut counts = std::collections::BTreeMap::<String, usize>::new();
+        match layers[graph].as_array() {
+            Some(list) => {
+                for l in list {
+                    *counts
+                        .entry(l["precision"].as_str().unwrap_or("?").to_string())
+                        .or_default() += 1;
+                }
+            }
+            None => {
+                counts.insert(m.precision.clone(), 0);
+            }
+        }
+        let counts: Vec<String> = counts
+            .iter()
+            .map(|(p, n)| {
+                if *n > 0 {
+                    format!("{n} {p}")
+                } else {
+                    format!("all {p}")
+                }
+            })
+            .collect();
+        let kernels: Vec<String> = kernels.iter().map(|(k, n)| format!("{k} x{n}")).collect();
+        println!(
+            "  {graph}: layers {}; kernels: {}",
+            counts.join(", "),
+            kernels.join(", ")
+        );
+        if a.layers {
+            if let Some(list) = layers[graph].as_array() {
+                for l in list {
+                    println!(
+                        "    {:<14} {:<14} {:?} {}",
+                        l["precision"].as_str().unwrap_or("?"),
+                        l["op"].as_str().unwrap_or("?"),
+                        l["weight_shape"],
+                        l["node"].as_str().unwrap_or("?")
+                    );
+                }
+            }
+        }
+    }
+    let choices = pointst3r::runtime::ops::int8linear::int8_choices();
+    if !choices.is_empty() {
+        let mut counts = std::collections::BTreeMap::<String, usize>::new();
+        for c in &choices {
+            *counts.entry(c.kernel.name()).or_default() += 1;
+        }
+        let counts: Vec<String> = counts.iter().map(|(k, n)| format!("{k} x{n}")).collect();
+        println!(
+            "\nint8 layers, kernel chosen at load (fastest measured of ours, tract's int8, f32 on \
+             dequantised weights; POINTST3R_INT8_KERNEL forces one): {}",
+            counts.join(", ")
+        );
+        let mut shown = std::collections::HashSet::new();
+        for c in &choices {
+            // One line per distinct shape (layers of one shape share the measurement), or
+            // every layer with --layers.
+            if a.layers || shown.insert((c.m, c.k, c.n)) {
+                println!(
+                    "  {:>4} x {:>4} x {:>4}  {:<16} {}{}",
+                    c.m,
+                    c.k,
+                    c.n,
+                    c.kernel.name(),
+                    c.why,
+                    if a.layers {
+                        format!("  [{}]", c.layer)
+                    } else {
+                        String::new()
+                    }
+                );
+            }
+        }
+    }
+    if let Some(w) = cpu.warning_for(&m.precision) {
+        println!("\n{w}");
+    }
+    Ok(())
+}

@@ -1,0 +1,63 @@
+//! The tracker's settings and its pixel conventions.
+
+use crate::runtime::LoadOptions;
+
+/// Tracker settings.
+#[derive(Clone, Copy, Debug)]
+pub struct TrackerOptions {
+    /// Also run the pointmap graph and fill [`TrackPoint::xyz`].
+    pub three_d: bool,
+    /// Sub-pixel refinement: a parabola through the cosine scores of the match's neighbours,
+    /// per axis (off in the paper's procedure).
+    pub refine: bool,
+    /// Pairs (and frames) in flight at once, one worker thread each.
+    pub threads: usize,
+    /// Frames to reserve room for (streaming: avoids growing the track buffer).
+    pub frames_hint: usize,
+    /// Frames of points kept for [`PointTracker::frame`] once every query frame has arrived:
+    /// `None` keeps every frame's (needed by [`PointTracker::tracks`]); `Some(k)` keeps at
+    /// least the last `max(k, 1)` and at most `2 max(k, 1)` frames' points, dropping older ones
+    /// a block at a time, so the track buffer stops growing. Until the last query frame has
+    /// arrived every frame is kept, since queries starting later are tracked back through them.
+    pub history: Option<usize>,
+    /// How query and track coordinates map to the network's pixels.
+    pub convention: PixelConvention,
+}
+
+/// How a point of the original frame maps to the network's input (`W x H` to `W_in x H_in`)
+/// and a matched network pixel `j` back.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum PixelConvention {
+    /// tapnet's raster convention: (0, 0) is the top-left corner of the top-left pixel and the
+    /// resize keeps pixel areas, so `x_in = x * W_in / W - 0.5` (network pixel centres at
+    /// integers) and `x = (j + 0.5) * W / W_in`.
+    #[default]
+    Raster,
+    /// PointSt3R's evaluation scripts: coordinates have pixel centres at integers in both
+    /// sizes and are scaled without a half-pixel shift: `x_in = x * W_in / W`,
+    /// `x = j * W / W_in`.
+    PointSt3R,
+}
+
+impl Default for TrackerOptions {
+    fn default() -> Self {
+        TrackerOptions {
+            three_d: false,
+            refine: false,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            frames_hint: 0,
+            history: None,
+            convention: PixelConvention::Raster,
+        }
+    }
+}
+
+impl TrackerOptions {
+    /// What the network needs to be loaded with for these options.
+    pub fn load_options(&self) -> LoadOptions {
+        LoadOptions {
+            pointmap: self.three_d,
+            ..Default::default()
+        }
+    }
+}
