@@ -40,5 +40,6 @@ pub mod viz;
 pub use error::{Error, Result};
 pub use runtime::{Bundle, LoadOptions, Network};
 pub use tracker::{
-    ModelTracker, PixelConvention, PointTracker, Query, TrackPoint, TrackerOptions, Tracks,
+    Decode, ModelTracker, PixelConvention, PointTracker, Query, TrackPoint, TrackerOptions, Tracks,
+    ViterbiParams,
 };

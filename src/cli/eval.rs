@@ -12,7 +12,7 @@ use pointst3r::io::{self};
 use pointst3r::metrics::QueryMode;
 use pointst3r::{Bundle, ModelTracker, TrackerOptions};
 
-use super::{bar, check_output, default_model, warn_if_slow, DatasetArgs};
+use super::{bar, check_output, default_model, warn_if_slow, DatasetArgs, DecodeArgs};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Protocol {
@@ -45,6 +45,8 @@ pub struct EvalArgs {
     /// Sub-pixel refinement of each match (with --model).
     #[arg(long)]
     refine: bool,
+    #[command(flatten)]
+    decode: DecodeArgs,
     /// Pairs in flight at once (with --model; default: the number of cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -138,6 +140,7 @@ fn eval_model_tracker(a: &EvalArgs, mp: &indicatif::MultiProgress) -> Result<Mod
     warn_if_slow(&bundle);
     let mut opts = TrackerOptions {
         refine: a.refine,
+        decode: a.decode.decode()?,
         ..TrackerOptions::default()
     };
     if let Some(n) = a.threads {
@@ -186,6 +189,9 @@ fn eval_pointst3r(
     }
     if a.refine {
         bail!("--protocol pointst3r takes the argmax pixel, as the paper: drop --refine");
+    }
+    if a.decode.decode != super::DecodeKind::Argmax {
+        bail!("--protocol pointst3r decodes with the paper's argmax: drop --decode");
     }
     let mut tracker = eval_model_tracker(a, mp)?;
     let pb = mp.add(bar(ds.len() as u64, "eval"));

@@ -8,7 +8,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use pointst3r::data::Format;
-use pointst3r::Bundle;
+use pointst3r::{Bundle, Decode, ViterbiParams};
 
 pub mod eval;
 pub mod info;
@@ -17,6 +17,55 @@ pub mod report;
 pub mod show;
 pub mod synth;
 pub mod track;
+
+/// How matches become tracks (`track`, `eval`).
+#[derive(Args)]
+pub struct DecodeArgs {
+    /// `argmax`: each target frame's cosine argmax on its own (the paper's tracker).
+    /// `viterbi`: a path through each query's best local maxima along the video, outward from
+    /// its query frame, with a motion cost and the visibility head as the occluded state
+    /// (offline; README "Decoding").
+    #[arg(long, value_enum, default_value = "argmax")]
+    pub decode: DecodeKind,
+    /// Viterbi: candidates (local maxima of the cosine map) per query and frame.
+    #[arg(long, default_value_t = ViterbiParams::default().k)]
+    pub viterbi_k: usize,
+    /// Viterbi: motion scale, pixels of the frame scaled to 256 pixels wide.
+    #[arg(long, default_value_t = ViterbiParams::default().sigma)]
+    pub viterbi_sigma: f32,
+    /// Viterbi: jump length beyond which a jump costs no more (same pixels as the sigma).
+    #[arg(long, default_value_t = ViterbiParams::default().cap)]
+    pub viterbi_cap: f32,
+    /// Viterbi: cosine units per unit of motion cost.
+    #[arg(long, default_value_t = ViterbiParams::default().temperature)]
+    pub viterbi_temperature: f32,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DecodeKind {
+    Argmax,
+    Viterbi,
+}
+
+impl DecodeArgs {
+    pub fn decode(&self) -> Result<Decode> {
+        Ok(match self.decode {
+            DecodeKind::Argmax => Decode::Argmax,
+            DecodeKind::Viterbi => {
+                let p = ViterbiParams {
+                    k: self.viterbi_k,
+                    sigma: self.viterbi_sigma,
+                    cap: self.viterbi_cap,
+                    temperature: self.viterbi_temperature,
+                };
+                if let Err(e) = p.validate() {
+                    bail!("--{e}");
+                }
+                Decode::Viterbi(p)
+            }
+        })
+    }
+}
 
 #[derive(Args)]
 pub struct DatasetArgs {

@@ -10,7 +10,7 @@ use pointst3r::io::frames::FrameSource;
 use pointst3r::io::{self, tracks};
 use pointst3r::{viz, Bundle, Network, PointTracker, TrackerOptions};
 
-use super::{bar, check_output, default_model, warn_if_slow};
+use super::{bar, check_output, default_model, warn_if_slow, DecodeArgs};
 
 #[derive(Args)]
 pub struct TrackArgs {
@@ -45,6 +45,8 @@ pub struct TrackArgs {
     /// Sub-pixel refinement of each match (off in the paper's procedure).
     #[arg(long)]
     refine: bool,
+    #[command(flatten)]
+    decode: DecodeArgs,
     /// Pairs in flight at once (default: the number of cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -126,6 +128,7 @@ pub fn cmd_track(a: TrackArgs) -> Result<()> {
     let mut opts = TrackerOptions {
         three_d: a.three_d,
         refine: a.refine,
+        decode: a.decode.decode()?,
         frames_hint: src.len_hint().unwrap_or(0),
         ..TrackerOptions::default()
     };

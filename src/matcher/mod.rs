@@ -17,6 +17,7 @@
 //! has its centre at (x, y) = (j, i); coordinates outside the map are clamped to its border.
 
 mod kernels;
+mod maps;
 
 use crate::error::{Error, Result};
 
@@ -274,6 +275,34 @@ impl Matcher {
         if map.pixels() >= u32::MAX as usize {
             return Err(Error::Invalid("descriptor map has too many pixels".into()));
         }
+        self.normalise(n)?;
+        let c = self.channels;
+        let k = self.k;
+        self.results[..n * k].fill(Match::EMPTY);
+        let mut finite = true;
+        for b in (0..n).step_by(BLOCK) {
+            let nb = BLOCK.min(n - b);
+            let q = &self.queries[b * c..(b + nb) * c];
+            let r = &mut self.results[b * k..(b + nb) * k];
+            finite &= kernels::block(self.isa, map, q, nb, k, r);
+        }
+        if !finite {
+            return Err(Error::Invalid(
+                "descriptor map holds non-finite values".into(),
+            ));
+        }
+        Ok(&self.results[..n * k])
+    }
+
+    /// Divides query descriptors `0..n` by their norms, as [`Matcher::top_k`] does first (call
+    /// it before [`Matcher::score_maps`]). A non-finite query is an error.
+    pub fn normalise(&mut self, n: usize) -> Result<()> {
+        if n > self.max_queries {
+            return Err(Error::Invalid(format!(
+                "{n} queries, the matcher was sized for {}",
+                self.max_queries
+            )));
+        }
         let c = self.channels;
         for (i, q) in self.queries[..n * c].chunks_exact_mut(c).enumerate() {
             let mut nrm = 0.0f32;
@@ -290,21 +319,53 @@ impl Matcher {
                 *v *= inv;
             }
         }
-        let k = self.k;
-        self.results[..n * k].fill(Match::EMPTY);
-        let mut finite = true;
-        for b in (0..n).step_by(BLOCK) {
-            let nb = BLOCK.min(n - b);
-            let q = &self.queries[b * c..(b + nb) * c];
-            let r = &mut self.results[b * k..(b + nb) * k];
-            finite &= kernels::block(self.isa, map, q, nb, k, r);
+        Ok(())
+    }
+
+    /// The whole cosine map of queries `start..start + nb` (at most [`BLOCK`], normalised by
+    /// [`Matcher::normalise`]) over every pixel of `map`, into `out` (`[nb, H*W]`): the same
+    /// scores as [`Matcher::top_k`], bit for bit, for decoders that need more than the top-k.
+    pub fn score_maps(
+        &self,
+        map: &DescMap,
+        start: usize,
+        nb: usize,
+        out: &mut [f32],
+    ) -> Result<()> {
+        if nb == 0 || nb > BLOCK || start + nb > self.max_queries {
+            return Err(Error::Invalid(format!(
+                "score maps for queries {start}..{}: at most {BLOCK} of the {} the matcher holds",
+                start + nb,
+                self.max_queries
+            )));
         }
-        if !finite {
+        if map.channels() != self.channels {
+            return Err(Error::Invalid(format!(
+                "descriptor map has {} channels, the matcher {}",
+                map.channels(),
+                self.channels
+            )));
+        }
+        if out.len() != nb * map.pixels() {
+            return Err(Error::Invalid(format!(
+                "score maps need {} values, the buffer holds {}",
+                nb * map.pixels(),
+                out.len()
+            )));
+        }
+        let c = self.channels;
+        if !maps::maps(
+            self.isa,
+            map,
+            &self.queries[start * c..(start + nb) * c],
+            nb,
+            out,
+        ) {
             return Err(Error::Invalid(
                 "descriptor map holds non-finite values".into(),
             ));
         }
-        Ok(&self.results[..n * k])
+        Ok(())
     }
 }
 

@@ -44,6 +44,7 @@
 //! ```
 
 mod batch;
+pub mod decode;
 mod options;
 mod pair;
 
@@ -51,11 +52,13 @@ use std::ops::Deref;
 use std::sync::Arc;
 
 pub use self::batch::ModelTracker;
+use self::decode::{viterbi_chain, Candidate, ChainScratch, REFERENCE_WIDTH};
+pub use self::decode::{Decode, ViterbiParams};
 pub use self::options::{PixelConvention, TrackerOptions};
 use self::pair::{Group, PairMatcher, Rows};
 use crate::error::{Error, Result};
 pub use crate::io::tracks::{Query, TrackPoint, Tracks};
-use crate::matcher::Matcher;
+use crate::matcher::{Matcher, BLOCK};
 use crate::runtime::{Frame, Network, PairOutputs, PointmapOutputs, Session, Tokens};
 
 /// Tracks a fixed set of queries through frames fed one at a time (or several at once).
@@ -76,6 +79,9 @@ pub struct PointTracker {
     base: usize,
     /// Where a dropped query frame's own point (its 3D estimate) is written.
     scratch: Vec<TrackPoint>,
+    /// `[frames - base, n, k]`: each query's candidates per frame for the Viterbi decoder
+    /// (empty for the argmax).
+    cands: Vec<Candidate>,
     sessions: Vec<Session>,
     pm: PairMatcher,
     on_pair: Option<Box<dyn FnMut() + Send>>,
@@ -101,6 +107,24 @@ impl PointTracker {
                     .into(),
             ));
         }
+        if let Decode::Viterbi(p) = &opts.decode {
+            p.validate().map_err(Error::Invalid)?;
+            if opts.history.is_some() {
+                return Err(Error::Invalid(
+                    "the Viterbi decoder is offline: it needs every frame's candidates \
+                     (history None)"
+                        .into(),
+                ));
+            }
+            if opts.three_d {
+                return Err(Error::Invalid(
+                    "3D output is not available with the Viterbi decoder yet: use the argmax"
+                        .into(),
+                ));
+            }
+        }
+        let kk = opts.decode.candidates();
+        let viterbi = matches!(opts.decode, Decode::Viterbi(_));
         let (w, h) = net.input_size();
         let (wi, hi) = (w as usize, h as usize);
         let (sx, sy) = (f64::from(w) / f64::from(fw), f64::from(h) / f64::from(fh));
@@ -159,6 +183,14 @@ impl PointTracker {
             refine: opts.refine,
             shift,
             scale: (1.0 / sx, 1.0 / sy),
+            k: kk,
+            viterbi,
+            maps: if viterbi {
+                vec![0.0; BLOCK * wi * hi]
+            } else {
+                Vec::new()
+            },
+            peaks: Vec::with_capacity(kk),
         };
         let sessions = (0..opts.threads.max(1))
             .map(|_| net.session())
@@ -179,6 +211,11 @@ impl PointTracker {
             ),
             base: 0,
             scratch: vec![TrackPoint::PENDING; n],
+            cands: if viterbi {
+                Vec::with_capacity(opts.frames_hint * n * kk)
+            } else {
+                Vec::new()
+            },
             sessions,
             pm,
             on_pair: None,
@@ -299,6 +336,10 @@ impl PointTracker {
         let last = self.frames;
         self.points
             .resize((last - self.base) * self.n, TrackPoint::PENDING);
+        if self.pm.viterbi {
+            self.cands
+                .resize((last - self.base) * self.n * self.pm.k, Candidate::NONE);
+        }
         // The work: old query frames into the new frames; new query frames into every frame.
         let mut work = Vec::new();
         for (g, group) in self.groups.iter().enumerate() {
@@ -371,6 +412,7 @@ impl PointTracker {
                     &mut self.groups[g],
                     Rows {
                         points: &mut self.points,
+                        cands: &mut self.cands,
                         base: self.base,
                         scratch: &mut self.scratch,
                     },
@@ -402,6 +444,7 @@ impl PointTracker {
         debug_assert_ne!(q, t);
         let Rows {
             points,
+            cands,
             base,
             scratch,
         } = rows;
@@ -424,7 +467,13 @@ impl PointTracker {
             let (a, b) = points.split_at_mut(t * n);
             (&mut b[..n], &mut a[q * n..(q + 1) * n])
         };
-        pm.run(group, out, pmo, row, query_row)
+        let kk = pm.k;
+        let cands: &mut [Candidate] = if pm.viterbi {
+            &mut cands[t * n * kk..(t + 1) * n * kk]
+        } else {
+            &mut []
+        };
+        pm.run(group, out, pmo, row, query_row, cands)
     }
 
     /// The per-pair hot path on its own: matches the queries of query frame `query_frame` with
@@ -454,6 +503,7 @@ impl PointTracker {
             &mut self.groups[g],
             Rows {
                 points: &mut self.points,
+                cands: &mut self.cands,
                 base: self.base,
                 scratch: &mut self.scratch,
             },
@@ -468,6 +518,13 @@ impl PointTracker {
     /// All tracks so far; an error if some query's frame never arrived, or if frames were
     /// dropped ([`TrackerOptions::history`]).
     pub fn tracks(&self) -> Result<Tracks> {
+        self.tracks_decoded(&self.opts.decode)
+    }
+
+    /// All tracks so far, decoded with `decode` instead of the tracker's own: the argmax, or
+    /// the Viterbi decoder with other parameters (the tracker must keep candidates, set up with
+    /// [`Decode::Viterbi`], and at least as many per frame). The network does not run again.
+    pub fn tracks_decoded(&self, decode: &Decode) -> Result<Tracks> {
         if let Some(g) = self.groups.iter().find(|g| g.frame >= self.frames) {
             return Err(Error::Invalid(format!(
                 "query {} starts at frame {}, but only {} frames were given",
@@ -476,16 +533,64 @@ impl PointTracker {
         }
         if self.base > 0 {
             return Err(Error::Invalid(format!(
-                "the points of frames 0..{} were dropped (history {:?}): read frame(t) while \
-                 streaming, or keep every frame (history None)",
+                "the points of frames 0..{} were dropped (history {:?}): read frame(t) while                  streaming, or keep every frame (history None)",
                 self.base, self.opts.history
             )));
         }
-        Ok(Tracks::from_points(
-            self.n,
-            self.frames,
-            self.points.clone(),
-        ))
+        let mut points = self.points.clone();
+        if let Decode::Viterbi(p) = decode {
+            p.validate().map_err(Error::Invalid)?;
+            if !self.pm.viterbi || p.k > self.pm.k {
+                return Err(Error::Invalid(format!(
+                    "Viterbi decoding with {} candidates needs a tracker set up to keep at least                      that many (Decode::Viterbi, k >= {}); this one keeps {}",
+                    p.k,
+                    p.k,
+                    if self.pm.viterbi { self.pm.k } else { 0 }
+                )));
+            }
+            self.decode_viterbi(p, &mut points);
+        }
+        Ok(Tracks::from_points(self.n, self.frames, points))
+    }
+
+    /// Replaces every query's per-frame argmax with the Viterbi path through its candidates,
+    /// forward and backward from its query frame (visibility stays the head's call).
+    fn decode_viterbi(&self, p: &ViterbiParams, points: &mut [TrackPoint]) {
+        let (n, kk, stride, frames) = (self.n, p.k, self.pm.k, self.frames);
+        let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
+        let mut scratch = ChainScratch::default();
+        let mut chain: Vec<&[Candidate]> = Vec::with_capacity(frames);
+        let mut visible = Vec::with_capacity(frames);
+        let mut ts = Vec::with_capacity(frames);
+        let mut pick = vec![0usize; frames];
+        for g in &self.groups {
+            for (&i, &start) in g.rows.iter().zip(&g.orig) {
+                for forward in [true, false] {
+                    ts.clear();
+                    if forward {
+                        ts.extend(g.frame + 1..frames);
+                    } else {
+                        ts.extend((0..g.frame).rev());
+                    }
+                    chain.clear();
+                    visible.clear();
+                    for &t in &ts {
+                        let at = (t * n + i) * stride;
+                        chain.push(&self.cands[at..at + kk]);
+                        visible.push(points[t * n + i].visible);
+                    }
+                    let pick = &mut pick[..ts.len()];
+                    viterbi_chain(start, &chain, &visible, p, scale, &mut scratch, pick);
+                    for (&t, &j) in ts.iter().zip(pick.iter()) {
+                        let c = self.cands[(t * n + i) * stride + j];
+                        let pt = &mut points[t * n + i];
+                        pt.x = c.x;
+                        pt.y = c.y;
+                        pt.score = c.score;
+                    }
+                }
+            }
+        }
     }
 }
 

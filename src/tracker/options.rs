@@ -1,5 +1,6 @@
 //! The tracker's settings and its pixel conventions.
 
+use super::decode::Decode;
 use crate::runtime::LoadOptions;
 
 /// Tracker settings.
@@ -22,6 +23,10 @@ pub struct TrackerOptions {
     pub history: Option<usize>,
     /// How query and track coordinates map to the network's pixels.
     pub convention: PixelConvention,
+    /// How the matcher's output becomes tracks: the paper's per-frame argmax, or a path
+    /// through each query's candidates ([`Decode::Viterbi`]: offline, needs `history: None`
+    /// and no 3D yet).
+    pub decode: Decode,
 }
 
 /// How a point of the original frame maps to the network's input (`W x H` to `W_in x H_in`)
@@ -48,6 +53,7 @@ impl Default for TrackerOptions {
             frames_hint: 0,
             history: None,
             convention: PixelConvention::Raster,
+            decode: Decode::Argmax,
         }
     }
 }

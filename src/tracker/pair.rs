@@ -1,9 +1,10 @@
 //! The per-pair hot path of the tracker: query groups, descriptor sampling, matching and the
 //! rows of the track buffer one pair writes.
 
+use super::decode::{peaks, Candidate};
 use crate::error::{Error, Result};
 use crate::io::tracks::TrackPoint;
-use crate::matcher::{DescMap, Matcher};
+use crate::matcher::{DescMap, Matcher, BLOCK};
 use crate::runtime::{PairOutputs, PointmapOutputs};
 
 /// Queries sharing a query frame.
@@ -31,6 +32,15 @@ pub(super) struct PairMatcher {
     pub(super) shift: f64,
     /// Original pixels per network pixel.
     pub(super) scale: (f64, f64),
+    /// Candidates kept per query and frame: 1 for the argmax, `k` for the Viterbi decoder
+    /// (which then fills them from the peaks of whole cosine maps).
+    pub(super) k: usize,
+    /// `[BLOCK, H*W]` cosine maps (empty unless `k > 1`).
+    pub(super) maps: Vec<f32>,
+    /// One map's peaks (capacity `k`).
+    pub(super) peaks: Vec<(u32, f32)>,
+    /// Whether candidates are kept for the Viterbi decoder.
+    pub(super) viterbi: bool,
 }
 
 /// `[H*W, C]` -> `[C, H*W]`, in blocks of 64 pixels (a block's reads stay in L1 and each
@@ -123,6 +133,7 @@ impl PairMatcher {
         pm: Option<&PointmapOutputs>,
         row: &mut [TrackPoint],
         query_row: &mut [TrackPoint],
+        cands: &mut [Candidate],
     ) -> Result<()> {
         let (c, w, h) = (self.channels, self.width, self.height);
         let n = group.rows.len();
@@ -143,9 +154,63 @@ impl PairMatcher {
             &self.planar2
         };
         let map2 = DescMap::new(d2, c, h, w)?;
-        self.matcher.top_k(&map2, n)?;
         let vis = out.vis1();
         let (sx, sy) = self.scale;
+        if self.viterbi {
+            // Candidates for the Viterbi decoder: the k best local maxima of each query's
+            // whole cosine map; the provisional point is the best of them (the argmax).
+            debug_assert!(
+                pm.is_none(),
+                "3D with the Viterbi decoder is refused at setup"
+            );
+            let (hw, kk) = (w * h, self.k);
+            self.matcher.normalise(n)?;
+            for b0 in (0..n).step_by(BLOCK) {
+                let nb = BLOCK.min(n - b0);
+                let maps = &mut self.maps[..nb * hw];
+                self.matcher.score_maps(&map2, b0, nb, maps)?;
+                for kq in 0..nb {
+                    let s = &maps[kq * hw..(kq + 1) * hw];
+                    peaks(s, w, h, kk, &mut self.peaks);
+                    let k = b0 + kq;
+                    let i = group.rows[k];
+                    let cs = &mut cands[i * kk..(i + 1) * kk];
+                    for (slot, cand) in cs.iter_mut().enumerate() {
+                        let Some(&(p, score)) = self.peaks.get(slot) else {
+                            *cand = Candidate::NONE;
+                            continue;
+                        };
+                        let p = p as usize;
+                        let (jx, jy) = (p % w, p / w);
+                        let (mut fx, mut fy) = (jx as f32, jy as f32);
+                        if self.refine {
+                            if jx > 0 && jx + 1 < w {
+                                fx += parabola_offset(s[p - 1], score, s[p + 1]);
+                            }
+                            if jy > 0 && jy + 1 < h {
+                                fy += parabola_offset(s[p - w], score, s[p + w]);
+                            }
+                        }
+                        *cand = Candidate {
+                            x: ((f64::from(fx) + self.shift) * sx) as f32,
+                            y: ((f64::from(fy) + self.shift) * sy) as f32,
+                            score,
+                        };
+                    }
+                    let best = cs[0];
+                    let visible = vis.is_some_and(|v| v[group.pixel[k]] > 0.0);
+                    row[i] = TrackPoint {
+                        x: best.x,
+                        y: best.y,
+                        visible: vis.is_none() || visible,
+                        score: best.score,
+                        xyz: [f32::NAN; 3],
+                    };
+                }
+            }
+            return Ok(());
+        }
+        self.matcher.top_k(&map2, n)?;
         for k in 0..n {
             let best = self.matcher.result(k)[0];
             let (jx, jy) = best.xy(w);
@@ -191,6 +256,8 @@ impl PairMatcher {
 /// The track buffer as [`PointTracker::match_into`] writes it.
 pub(super) struct Rows<'a> {
     pub(super) points: &'a mut [TrackPoint],
+    /// `[frames - base, n, k]` Viterbi candidates (empty for the argmax).
+    pub(super) cands: &'a mut [Candidate],
     pub(super) base: usize,
     pub(super) scratch: &'a mut [TrackPoint],
 }

@@ -22,6 +22,7 @@ const EXP_FLOOR: f32 = -87.0;
 /// Lanes of the vector kernel (the scalar reference sums in the same 16 lanes).
 const LANES: usize = 16;
 
+/// The scalar reference of the vector `exp`, operation for operation.
 pub fn exp_scalar(x: f32) -> f32 {
     let x = x.max(EXP_FLOOR);
     let kf = (x * LOG2E).round_ties_even();

@@ -160,8 +160,6 @@ impl EvalOp for FusedAttention {
     }
 }
 
-/// The scalar reference of the vector `exp`, operation for operation.
-
 impl TypedOp for FusedAttention {
     as_op!();
 

@@ -1,0 +1,165 @@
+//! Scores several decodings of the same matcher output on a dataset in one run: the network and
+//! the matcher run once per video (the Viterbi decoder keeps every frame's candidates), then the
+//! argmax and the Viterbi decoder at each parameter set are scored with `pointst3r eval`'s
+//! metrics (tapnet "first" queries). For choosing the Viterbi parameters on training videos,
+//! and for measuring the chosen ones on val at the price of one tracking run.
+//!
+//! ```text
+//! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP ...]
+//! ```
+//!
+//! Writes `OUT_DIR/decode_<i>.npz` (the predictions, `pointst3r eval --predictions` layout)
+//! and prints one row per decoding: delta_avg, AJ, OA, < 1 / < 2 px, and the dynamic /
+//! static splits where the dataset labels them (x100).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use pointst3r::data::{self, Format, Video};
+use pointst3r::eval::{self, Prediction, PredictionWriter, Shard, Tracker};
+use pointst3r::metrics::{Metrics, QueryMode, QuerySet};
+use pointst3r::{Bundle, Decode, Network, PointTracker, Query, TrackerOptions, ViterbiParams};
+
+struct Multi {
+    net: Arc<Network>,
+    decodes: Vec<Decode>,
+    writers: Vec<PredictionWriter>,
+    kmax: usize,
+}
+
+impl Tracker for Multi {
+    fn name(&self) -> String {
+        "tune_decode".into()
+    }
+
+    fn predict(&mut self, video: &Video, queries: &QuerySet) -> pointst3r::Result<Prediction> {
+        let source = Path::new(&video.name);
+        let frames = (0..video.num_frames())
+            .map(|t| video.frames.get(t, source))
+            .collect::<pointst3r::Result<Vec<_>>>()?;
+        let q: Vec<Query> = queries
+            .query_points
+            .outer_iter()
+            .map(|r| Query {
+                t: r[0].round_ties_even().max(0.0) as usize,
+                x: r[2],
+                y: r[1],
+            })
+            .collect();
+        let opts = TrackerOptions {
+            decode: Decode::Viterbi(ViterbiParams {
+                k: self.kmax,
+                ..Default::default()
+            }),
+            frames_hint: frames.len(),
+            ..TrackerOptions::default()
+        };
+        let size = frames[0].dimensions();
+        let mut pt = PointTracker::new(self.net.clone(), size, &q, opts)?;
+        pt.push_frames(&frames)?;
+        let mut first = None;
+        for (d, w) in self.decodes.iter().zip(&mut self.writers) {
+            let pred = pt.tracks_decoded(d)?.to_prediction();
+            w.add(video, queries, &pred)?;
+            first.get_or_insert(pred);
+        }
+        Ok(first.expect("at least the argmax"))
+    }
+}
+
+fn row(name: &str, m: &Metrics, dynamic: Option<&Metrics>, stat: Option<&Metrics>) -> String {
+    let g = |m: &Metrics, k: &str| m.get(k).map_or(f64::NAN, |v| 100.0 * v);
+    let d = |m: Option<&Metrics>| m.map_or(f64::NAN, |m| g(m, "average_pts_within_thresh"));
+    format!(
+        "| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+        g(m, "average_pts_within_thresh"),
+        g(m, "average_jaccard"),
+        g(m, "occlusion_accuracy"),
+        g(m, "pts_within_1"),
+        g(m, "pts_within_2"),
+        d(dynamic),
+        d(stat),
+    )
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.len() < 3 {
+        anyhow::bail!("usage: tune_decode DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP ...]");
+    }
+    let (dataset, model, out) = (
+        PathBuf::from(&args[0]),
+        PathBuf::from(&args[1]),
+        PathBuf::from(&args[2]),
+    );
+    let mut decodes = vec![Decode::Argmax];
+    let sets: Vec<&str> = if args.len() > 3 {
+        args[3..].iter().map(|s| s.as_str()).collect()
+    } else {
+        vec!["24,2,40,0.05"]
+    };
+    for s in sets {
+        let v: Vec<f32> = s
+            .split(',')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("{s}: {e}"))?;
+        anyhow::ensure!(v.len() == 4, "{s}: expected K,SIGMA,CAP,TEMP");
+        let p = ViterbiParams {
+            k: v[0] as usize,
+            sigma: v[1],
+            cap: v[2],
+            temperature: v[3],
+        };
+        p.validate().map_err(anyhow::Error::msg)?;
+        decodes.push(Decode::Viterbi(p));
+    }
+    let kmax = decodes.iter().map(|d| d.candidates()).max().unwrap_or(1);
+    std::fs::create_dir_all(&out)?;
+    let paths: Vec<PathBuf> = (0..decodes.len())
+        .map(|i| out.join(format!("decode_{i}.npz")))
+        .collect();
+    let writers = paths
+        .iter()
+        .map(|p| PredictionWriter::create(p))
+        .collect::<pointst3r::Result<Vec<_>>>()?;
+    let net = Arc::new(Network::load(&Bundle::open(&model)?)?);
+    let ds = data::open(&dataset, Format::Auto)?;
+    let start = std::time::Instant::now();
+    let mut multi = Multi {
+        net,
+        decodes: decodes.clone(),
+        writers,
+        kmax,
+    };
+    eval::evaluate(&*ds, &mut multi, QueryMode::First, None, &mut |name| {
+        eprintln!("{name} done at {:.0} s", start.elapsed().as_secs_f64())
+    })?;
+    for w in multi.writers {
+        w.finish()?;
+    }
+    println!("cpu: {}", pointst3r::runtime::cpu::cpu_name());
+    println!("| decoding | delta_avg | AJ | OA | < 1 px | < 2 px | dynamic delta_avg | static delta_avg |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for (d, p) in decodes.iter().zip(&paths) {
+        let r = eval::score_predictions(
+            &*ds,
+            std::slice::from_ref(p),
+            QueryMode::First,
+            Shard::ALL,
+            &mut |_| {},
+        )?;
+        let name = match d {
+            Decode::Argmax => "argmax".to_string(),
+            Decode::Viterbi(p) => format!(
+                "viterbi k {} sigma {} cap {} temp {}",
+                p.k, p.sigma, p.cap, p.temperature
+            ),
+        };
+        println!(
+            "{}",
+            row(&name, &r.mean, r.dynamic.as_ref(), r.static_.as_ref())
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,452 @@
+//! Decoding the matcher's output into tracks.
+//!
+//! [`Decode::Argmax`] is the paper's: each target frame's cosine argmax on its own.
+//! [`Decode::Viterbi`] keeps, per query and target frame, the `k` best local maxima of the
+//! cosine map ([`Peaks`]: 3x3 non-maximum suppression, sub-pixel refined like the argmax) and
+//! picks one per frame by a dynamic programme along the video, outward from the query frame in
+//! both directions (the query point fixed at its own frame):
+//!
+//! - a candidate costs `(best score - its score) / temperature` (the argmax costs 0);
+//! - a step between consecutive frames where the point is visible costs
+//!   `min(d, cap)^2 / (2 sigma^2)`, `d` the distance between the two picks in pixels of the
+//!   frame scaled to [`REFERENCE_WIDTH`] (so the motion model follows the frame size);
+//! - the visibility head's call is the occluded state: a step into or out of a frame where the
+//!   point is predicted occluded costs nothing, so a point that disappears can be re-found
+//!   anywhere after the occlusion, and an occluded frame keeps its own best candidate.
+//!
+//! The path minimises the summed cost exactly (Viterbi: `O(frames k^2)` per query).
+
+/// Frame width the motion scale (`sigma`, `cap`) is given at.
+pub const REFERENCE_WIDTH: f32 = 256.0;
+
+/// How the matcher's output becomes a track.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Decode {
+    /// Each target frame's cosine argmax on its own (the paper's tracker).
+    Argmax,
+    /// A path through each query's candidates along the video (module docs).
+    Viterbi(ViterbiParams),
+}
+
+impl Decode {
+    /// Candidates kept per query and frame (1 for the argmax).
+    pub fn candidates(&self) -> usize {
+        match self {
+            Decode::Argmax => 1,
+            Decode::Viterbi(p) => p.k,
+        }
+    }
+}
+
+/// The Viterbi decoder's parameters (module docs).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ViterbiParams {
+    /// Candidates (local maxima of the cosine map) per query and frame.
+    pub k: usize,
+    /// Motion scale, pixels at [`REFERENCE_WIDTH`].
+    pub sigma: f32,
+    /// Distance beyond which a jump costs no more, pixels at [`REFERENCE_WIDTH`].
+    pub cap: f32,
+    /// Cosine units per unit of cost.
+    pub temperature: f32,
+}
+
+impl Default for ViterbiParams {
+    fn default() -> Self {
+        // Chosen on four training videos (`examples/tune_decode.rs` on train videos
+        // 490-493 of the 256x192 training set; README "Decoding").
+        ViterbiParams {
+            k: 24,
+            sigma: 2.0,
+            cap: 40.0,
+            temperature: 0.05,
+        }
+    }
+}
+
+impl ViterbiParams {
+    /// Checks the parameters are usable (finite, positive, `k` at least 1).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.k == 0 || self.k > 64 {
+            return Err(format!("viterbi k {} is not in 1..=64", self.k));
+        }
+        for (v, what) in [
+            (self.sigma, "sigma"),
+            (self.cap, "cap"),
+            (self.temperature, "temperature"),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("viterbi {what} {v} is not a positive number"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One candidate position of a query in a frame: pixels of the original frame, and its cosine.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Candidate {
+    pub x: f32,
+    pub y: f32,
+    pub score: f32,
+}
+
+impl Candidate {
+    /// No candidate (fewer peaks than `k`): never picked.
+    pub const NONE: Candidate = Candidate {
+        x: f32::NAN,
+        y: f32::NAN,
+        score: f32::NEG_INFINITY,
+    };
+
+    pub fn is_none(&self) -> bool {
+        self.score == f32::NEG_INFINITY
+    }
+}
+
+/// Working memory of [`viterbi_chain`], sized once (`frames x k`).
+#[derive(Default)]
+pub struct ChainScratch {
+    cost: Vec<f32>,
+    back: Vec<u32>,
+}
+
+/// The best path along one chain of frames, outward from a fixed start point.
+///
+/// `cands[f]` holds frame `f`'s candidates (`k` each, [`Candidate::NONE`] padding; at least
+/// one real candidate per frame), `visible[f]` the visibility call, `start` the query point
+/// (visible), `scale` the factor from frame pixels to [`REFERENCE_WIDTH`] pixels. Writes the
+/// index of the picked candidate of every frame to `out`. Allocates nothing once `scratch`
+/// has grown to the chain's size.
+pub fn viterbi_chain(
+    start: (f32, f32),
+    cands: &[&[Candidate]],
+    visible: &[bool],
+    p: &ViterbiParams,
+    scale: f32,
+    scratch: &mut ChainScratch,
+    out: &mut [usize],
+) {
+    let n = cands.len();
+    debug_assert_eq!(visible.len(), n);
+    debug_assert_eq!(out.len(), n);
+    if n == 0 {
+        return;
+    }
+    let k = p.k;
+    let inv2s2 = 1.0 / (2.0 * p.sigma * p.sigma);
+    let cap2 = p.cap * p.cap;
+    let step = |a: (f32, f32), b: &Candidate| {
+        let (dx, dy) = ((a.0 - b.x) * scale, (a.1 - b.y) * scale);
+        (dx * dx + dy * dy).min(cap2) * inv2s2
+    };
+    let unary = |c: &Candidate, best: f32| {
+        if c.is_none() {
+            f32::INFINITY
+        } else {
+            (best - c.score) / p.temperature
+        }
+    };
+    scratch.cost.clear();
+    scratch.cost.resize(n * k, f32::INFINITY);
+    scratch.back.clear();
+    scratch.back.resize(n * k, 0);
+    let best_of = |f: usize| {
+        cands[f]
+            .iter()
+            .map(|c| c.score)
+            .fold(f32::NEG_INFINITY, f32::max)
+    };
+    // Frame 0: from the start point.
+    let b0 = best_of(0);
+    for (j, c) in cands[0][..k].iter().enumerate() {
+        let motion = if visible[0] { step(start, c) } else { 0.0 };
+        scratch.cost[j] = unary(c, b0) + motion;
+    }
+    for f in 1..n {
+        let bf = best_of(f);
+        let free = !(visible[f] && visible[f - 1]);
+        let (prev, cur) = scratch.cost.split_at_mut(f * k);
+        let prev = &prev[(f - 1) * k..];
+        for (j, c) in cands[f][..k].iter().enumerate() {
+            let u = unary(c, bf);
+            if !u.is_finite() {
+                continue;
+            }
+            let (mut bc, mut bi) = (f32::INFINITY, 0u32);
+            for (i, (&pc, pcand)) in prev.iter().zip(&cands[f - 1][..k]).enumerate() {
+                if !pc.is_finite() {
+                    continue;
+                }
+                let t = if free {
+                    pc
+                } else {
+                    pc + step((pcand.x, pcand.y), c)
+                };
+                // Ties go to the lower index (the better-scored candidate).
+                if t < bc {
+                    bc = t;
+                    bi = i as u32;
+                }
+            }
+            cur[j] = bc + u;
+            scratch.back[f * k + j] = bi;
+        }
+    }
+    // Backtrack from the cheapest end.
+    let last = &scratch.cost[(n - 1) * k..];
+    let mut j = (0..k).fold(0, |b, i| if last[i] < last[b] { i } else { b });
+    for f in (0..n).rev() {
+        out[f] = j;
+        j = scratch.back[f * k + j] as usize;
+    }
+}
+
+/// Non-maximum-suppressed peaks of a score map: the `k` best pixels that are at least every
+/// 3x3 neighbour (ties between equal neighbours go to the lower pixel index, so a plateau
+/// yields one peak), best first, ties to the lower index. `out` gets `(pixel, score)`.
+pub fn peaks(scores: &[f32], w: usize, h: usize, k: usize, out: &mut Vec<(u32, f32)>) {
+    debug_assert_eq!(scores.len(), w * h);
+    out.clear();
+    if k == 0 {
+        return;
+    }
+    for y in 0..h {
+        let row = y * w;
+        for x in 0..w {
+            let p = row + x;
+            let s = scores[p];
+            if s.is_nan() {
+                continue;
+            }
+            // The k-th best so far: a pixel below it cannot enter.
+            if out.len() == k && s <= out[k - 1].1 {
+                continue;
+            }
+            let mut peak = true;
+            'n: for dy in -1i32..=1 {
+                let yy = y as i32 + dy;
+                if yy < 0 || yy >= h as i32 {
+                    continue;
+                }
+                for dx in -1i32..=1 {
+                    let xx = x as i32 + dx;
+                    if (dx == 0 && dy == 0) || xx < 0 || xx >= w as i32 {
+                        continue;
+                    }
+                    let q = yy as usize * w + xx as usize;
+                    let t = scores[q];
+                    if t > s || (t == s && q < p) {
+                        peak = false;
+                        break 'n;
+                    }
+                }
+            }
+            if !peak {
+                continue;
+            }
+            // Insert keeping best first; equal scores keep scan (index) order.
+            let at = out.partition_point(|&(_, v)| v >= s);
+            if out.len() == k {
+                out.pop();
+            }
+            out.insert(at, (p as u32, s));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cand(x: f32, y: f32, score: f32) -> Candidate {
+        Candidate { x, y, score }
+    }
+
+    /// Every path enumerated: the cost of picking `path` (the module's definition, written
+    /// out again).
+    fn path_cost(
+        start: (f32, f32),
+        cands: &[Vec<Candidate>],
+        visible: &[bool],
+        p: &ViterbiParams,
+        scale: f32,
+        path: &[usize],
+    ) -> f32 {
+        let mut total = 0.0f32;
+        let mut prev = start;
+        let mut prev_vis = true;
+        for (f, &j) in path.iter().enumerate() {
+            let c = cands[f][j];
+            if c.is_none() {
+                return f32::INFINITY;
+            }
+            let best = cands[f].iter().map(|c| c.score).fold(f32::MIN, f32::max);
+            total += (best - c.score) / p.temperature;
+            if visible[f] && prev_vis {
+                let d2 = ((prev.0 - c.x) * scale).powi(2) + ((prev.1 - c.y) * scale).powi(2);
+                total += d2.min(p.cap * p.cap) / (2.0 * p.sigma * p.sigma);
+            }
+            prev = (c.x, c.y);
+            prev_vis = visible[f];
+        }
+        total
+    }
+
+    fn lcg(s: &mut u64) -> f32 {
+        *s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (*s >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    #[test]
+    fn viterbi_matches_brute_force() {
+        let mut seed = 7u64;
+        for case in 0..200 {
+            let k = 1 + case % 4;
+            let n = 1 + (case / 4) % 5;
+            let p = ViterbiParams {
+                k,
+                sigma: 2.0 + 6.0 * lcg(&mut seed),
+                cap: 5.0 + 40.0 * lcg(&mut seed),
+                temperature: 0.01 + 0.1 * lcg(&mut seed),
+            };
+            let scale = 0.5 + lcg(&mut seed);
+            let cands: Vec<Vec<Candidate>> = (0..n)
+                .map(|_| {
+                    (0..k)
+                        .map(|j| {
+                            // Some frames have fewer real peaks than k.
+                            if j > 0 && lcg(&mut seed) < 0.15 {
+                                Candidate::NONE
+                            } else {
+                                cand(60.0 * lcg(&mut seed), 40.0 * lcg(&mut seed), lcg(&mut seed))
+                            }
+                        })
+                        .collect()
+                })
+                .collect();
+            let visible: Vec<bool> = (0..n).map(|_| lcg(&mut seed) < 0.8).collect();
+            let start = (30.0, 20.0);
+            let refs: Vec<&[Candidate]> = cands.iter().map(|c| c.as_slice()).collect();
+            let mut out = vec![0; n];
+            viterbi_chain(
+                start,
+                &refs,
+                &visible,
+                &p,
+                scale,
+                &mut ChainScratch::default(),
+                &mut out,
+            );
+            // Enumerate all k^n paths.
+            let mut best = f32::INFINITY;
+            let mut path = vec![0usize; n];
+            loop {
+                best = best.min(path_cost(start, &cands, &visible, &p, scale, &path));
+                let mut f = 0;
+                while f < n {
+                    path[f] += 1;
+                    if path[f] < k {
+                        break;
+                    }
+                    path[f] = 0;
+                    f += 1;
+                }
+                if f == n {
+                    break;
+                }
+            }
+            let got = path_cost(start, &cands, &visible, &p, scale, &out);
+            assert!(
+                (got - best).abs() <= 1e-3 * best.abs().max(1.0),
+                "case {case}: viterbi {got} vs brute force {best} ({out:?})"
+            );
+        }
+    }
+
+    #[test]
+    fn viterbi_prefers_the_near_candidate_and_jumps_after_occlusion() {
+        let p = ViterbiParams {
+            k: 2,
+            sigma: 3.0,
+            cap: 40.0,
+            temperature: 0.05,
+        };
+        // Frame 0: a distractor 30 px away scores a little higher than the true point 1 px
+        // away: the path takes the near one.
+        let f0 = [cand(40.0, 10.0, 0.9), cand(11.0, 10.0, 0.88)];
+        let mut out = [9; 1];
+        let mut s = ChainScratch::default();
+        viterbi_chain((10.0, 10.0), &[&f0], &[true], &p, 1.0, &mut s, &mut out);
+        assert_eq!(out, [1]);
+        // With the frame predicted occluded, the step is free: the best score wins, and the
+        // next visible frame is free of the start point too.
+        let f1 = [cand(80.0, 10.0, 0.9), cand(12.0, 10.0, 0.5)];
+        let mut out = [9; 2];
+        viterbi_chain(
+            (10.0, 10.0),
+            &[&f0, &f1],
+            &[false, true],
+            &p,
+            1.0,
+            &mut s,
+            &mut out,
+        );
+        assert_eq!(out, [0, 0]);
+        // A far jump costs at most the cap: a much better score 100 px away wins.
+        let f2 = [cand(200.0, 10.0, 0.99), cand(11.0, 10.0, 0.2)];
+        let mut out = [9; 1];
+        viterbi_chain((10.0, 10.0), &[&f2], &[true], &p, 1.0, &mut s, &mut out);
+        // cap^2 / (2 sigma^2) = 88.9 vs (0.99 - 0.2) / 0.05 = 15.8 + 1/18: the near one.
+        assert_eq!(out, [1]);
+        let q = ViterbiParams { cap: 5.0, ..p };
+        viterbi_chain((10.0, 10.0), &[&f2], &[true], &q, 1.0, &mut s, &mut out);
+        // cap 5: 25 / 18 = 1.4 < 15.8: the far, better one.
+        assert_eq!(out, [0]);
+    }
+
+    #[test]
+    fn peaks_are_local_maxima_best_first() {
+        #[rustfmt::skip]
+        let m = [
+            0.1, 0.2, 0.1, 0.0, 0.5,
+            0.2, 0.9, 0.2, 0.0, 0.4,
+            0.1, 0.2, 0.1, 0.3, 0.0,
+            0.7, 0.7, 0.0, 0.0, 0.0,
+        ];
+        let mut out = Vec::new();
+        peaks(&m, 5, 4, 8, &mut out);
+        // 0.9 at 6; the 0.7 plateau at 15/16 gives one peak (15, the lower index); 0.5 at 4;
+        // 0.3 at 13 (its neighbours 0.4 at 9 is higher: not a peak); 0.0 cells are not
+        // peaks (neighbours above).
+        assert_eq!(out, vec![(6, 0.9), (15, 0.7), (4, 0.5)]);
+        peaks(&m, 5, 4, 2, &mut out);
+        assert_eq!(out, vec![(6, 0.9), (15, 0.7)]);
+        // The global maximum is always the first peak.
+        let mut seed = 3u64;
+        for _ in 0..50 {
+            let v: Vec<f32> = (0..7 * 5).map(|_| lcg(&mut seed)).collect();
+            peaks(&v, 7, 5, 4, &mut out);
+            let arg = (0..v.len()).fold(0, |b, i| if v[i] > v[b] { i } else { b });
+            assert_eq!(out[0].0 as usize, arg);
+            assert!(out.windows(2).all(|w| w[0].1 >= w[1].1));
+        }
+    }
+
+    #[test]
+    fn params_are_checked() {
+        assert!(ViterbiParams::default().validate().is_ok());
+        let bad = ViterbiParams {
+            sigma: f32::NAN,
+            ..Default::default()
+        };
+        assert!(bad.validate().unwrap_err().contains("sigma"));
+        let bad = ViterbiParams {
+            k: 0,
+            ..Default::default()
+        };
+        assert!(bad.validate().is_err());
+    }
+}

@@ -1,0 +1,170 @@
+//! The decoders of the matcher's output on the committed model and the bundled clip: the
+//! Viterbi decoder with one candidate is the argmax, bit for bit; its provisional points are
+//! the argmax; with its defaults it jumps less; and what it cannot do yet is refused.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use pointst3r::{
+    Bundle, Decode, Network, PointTracker, Query, TrackerOptions, Tracks, ViterbiParams,
+};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
+}
+
+fn clip(n: usize) -> Vec<image::RgbImage> {
+    (0..n)
+        .map(|i| {
+            pointst3r::io::imageio::read_rgb(&root().join(format!("assets/clip/{i:05}.jpg")))
+                .unwrap()
+        })
+        .collect()
+}
+
+fn queries((w, h): (u32, u32)) -> Vec<Query> {
+    let mut q = Vec::new();
+    for (k, t) in [0usize, 0, 0, 5, 5, 11].iter().enumerate() {
+        for j in 0..6 {
+            q.push(Query {
+                t: *t,
+                x: w as f32 * (0.1 + 0.13 * j as f32),
+                y: h as f32 * (0.15 + 0.12 * k as f32),
+            });
+        }
+    }
+    q
+}
+
+fn track(net: &Arc<Network>, frames: &[image::RgbImage], decode: Decode) -> Tracks {
+    let size = frames[0].dimensions();
+    let opts = TrackerOptions {
+        decode,
+        threads: 2,
+        ..TrackerOptions::default()
+    };
+    let mut t = PointTracker::new(net.clone(), size, &queries(size), opts).unwrap();
+    t.push_frames(frames).unwrap();
+    t.tracks().unwrap()
+}
+
+fn net() -> Arc<Network> {
+    let bundle = Bundle::open(root().join("models/pointst3r-small")).unwrap();
+    Arc::new(Network::load(&bundle).unwrap())
+}
+
+/// Frame-to-frame steps longer than `px` over all queries (frames where the point is visible
+/// in both).
+fn long_steps(t: &Tracks, px: f32) -> usize {
+    let mut n = 0;
+    for i in 0..t.num_queries() {
+        for f in 1..t.num_frames() {
+            let (a, b) = (t.get(i, f - 1), t.get(i, f));
+            if a.visible && b.visible && (a.x - b.x).hypot(a.y - b.y) > px {
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
+#[test]
+fn viterbi_with_one_candidate_is_the_argmax_and_defaults_jump_less() {
+    let net = net();
+    let frames = clip(16);
+    let argmax = track(&net, &frames, Decode::Argmax);
+    let one = track(
+        &net,
+        &frames,
+        Decode::Viterbi(ViterbiParams {
+            k: 1,
+            ..Default::default()
+        }),
+    );
+    let full = track(&net, &frames, Decode::Viterbi(ViterbiParams::default()));
+    let mut moved = 0;
+    for i in 0..argmax.num_queries() {
+        for f in 0..argmax.num_frames() {
+            let (a, b, c) = (argmax.get(i, f), one.get(i, f), full.get(i, f));
+            // One candidate: the argmax's bits (the whole-map scores equal the top-k's).
+            assert_eq!(a.x.to_bits(), b.x.to_bits(), "query {i} frame {f}");
+            assert_eq!(a.y.to_bits(), b.y.to_bits(), "query {i} frame {f}");
+            assert_eq!(a.score.to_bits(), b.score.to_bits());
+            // Visibility is the head's call in both decoders.
+            assert_eq!(a.visible, c.visible);
+            assert!(c.x.is_finite() && c.y.is_finite());
+            assert!(c.score <= a.score, "a pick never beats the argmax's score");
+            moved += usize::from(a.x != c.x || a.y != c.y);
+        }
+    }
+    let (w, _) = frames[0].dimensions();
+    let jump = 40.0 * w as f32 / 256.0;
+    let (ja, jv) = (long_steps(&argmax, jump), long_steps(&full, jump));
+    eprintln!("points moved by the path: {moved}; steps over {jump} px: argmax {ja}, viterbi {jv}");
+    assert!(moved > 0, "the path changed nothing");
+    assert!(jv <= ja, "viterbi jumps more ({jv}) than the argmax ({ja})");
+}
+
+#[test]
+fn viterbi_provisional_points_are_the_argmax() {
+    let net = net();
+    let frames = clip(6);
+    let size = frames[0].dimensions();
+    let q = queries(size);
+    let mk = |decode| {
+        let opts = TrackerOptions {
+            decode,
+            threads: 1,
+            ..TrackerOptions::default()
+        };
+        PointTracker::new(net.clone(), size, &q, opts).unwrap()
+    };
+    let (mut a, mut v) = (
+        mk(Decode::Argmax),
+        mk(Decode::Viterbi(ViterbiParams::default())),
+    );
+    for f in &frames {
+        let t = a.push_frame(f).unwrap();
+        assert_eq!(v.push_frame(f).unwrap(), t);
+        // Bits, not `==`: pending points are NaN.
+        let bits = |r: &[pointst3r::TrackPoint]| {
+            r.iter()
+                .map(|p| (p.x.to_bits(), p.y.to_bits(), p.visible, p.score.to_bits()))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(a.frame(t).unwrap()), bits(v.frame(t).unwrap()));
+    }
+}
+
+#[test]
+fn viterbi_refuses_what_it_cannot_do_yet() {
+    let net = net();
+    let size = (256, 192);
+    let q = [Query {
+        t: 0,
+        x: 10.0,
+        y: 10.0,
+    }];
+    let v = Decode::Viterbi(ViterbiParams::default());
+    let err = |opts: TrackerOptions| {
+        PointTracker::new(net.clone(), size, &q, opts)
+            .err()
+            .expect("refused")
+            .to_string()
+    };
+    let e = err(TrackerOptions {
+        decode: v,
+        history: Some(8),
+        ..TrackerOptions::default()
+    });
+    assert!(e.contains("history"), "{e}");
+    let bad = Decode::Viterbi(ViterbiParams {
+        sigma: -1.0,
+        ..Default::default()
+    });
+    let e = err(TrackerOptions {
+        decode: bad,
+        ..TrackerOptions::default()
+    });
+    assert!(e.contains("sigma"), "{e}");
+}
