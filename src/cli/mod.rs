@@ -59,7 +59,7 @@ impl DecodeArgs {
                     temperature: self.viterbi_temperature,
                 };
                 if let Err(e) = p.validate() {
-                    bail!("--{e}");
+                    bail!("--viterbi-{}", e.trim_start_matches("viterbi "));
                 }
                 Decode::Viterbi(p)
             }
