@@ -322,22 +322,11 @@ pub fn fuse_attention(model: &mut TypedModel) -> TractResult<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::runtime::kernels::testing::noise64 as noise;
     use crate::runtime::ops::matmul::swap_matmuls;
     use tract_onnx::tract_core::axes::AxesMapping;
     use tract_onnx::tract_core::ops::einsum::EinSum;
     use tract_onnx::tract_core::ops::math;
-
-    fn noise(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
-            })
-            .collect()
-    }
 
     /// How the attention of one block looks to tract after declutter: `q [h, m, d]`,
     /// `k [h, t, d]`, `v [h, t, e]`; scores `hmd,htd->hmt`, an optional scale multiply,
