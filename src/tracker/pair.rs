@@ -35,7 +35,7 @@ pub(super) struct PairMatcher {
     /// Candidates kept per query and frame: 1 for the argmax, `k` for the Viterbi decoder
     /// (which then fills them from the peaks of whole cosine maps).
     pub(super) k: usize,
-    /// `[BLOCK, H*W]` cosine maps (empty unless `k > 1`).
+    /// `[BLOCK, H*W]` cosine maps (empty unless `viterbi`).
     pub(super) maps: Vec<f32>,
     /// One map's peaks (capacity `k`).
     pub(super) peaks: Vec<(u32, f32)>,
