@@ -14,6 +14,10 @@
 //! (`i8-*`), and the whole `Int8Linear` op (activation quantisation + int8 product + rescale,
 //! `op-*`). Elements/s are multiply-adds.
 //!
+//! Group `blocking`: our kernel alone (`sgemm_packed`) on the small model's shapes with each
+//! K-block (`kc` 128: the default where the L1 is 32 KiB; 256: AVX-512 CPUs, 48 KiB), so the
+//! choice in `kernels::sgemm::kc_for` is measured on the CPU at hand.
+//!
 //! `cargo bench --bench sgemm -- --warm-up-time 1 --measurement-time 3`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
@@ -190,5 +194,32 @@ fn bench_int8(cr: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench, bench_attention, bench_int8);
+fn bench_blocking(cr: &mut Criterion) {
+    use pointst3r::runtime::kernels::sgemm::{sgemm_packed, Isa, PackedB};
+    let isa = Isa::detect();
+    let mut g = cr.benchmark_group("blocking");
+    g.sample_size(20);
+    for &(m, k, n) in &[
+        (192usize, 256usize, 1024usize),
+        (192, 1024, 256),
+        (192, 288, 384),
+    ] {
+        g.throughput(Throughput::Elements((m * k * n) as u64));
+        let a = noise(m * k, 5);
+        let b = noise(k * n, 6);
+        let mut c = vec![0f32; m * n];
+        let mut scratch = Vec::new();
+        for kc in [96usize, 128, 256] {
+            let pb = PackedB::with_kc(&b, k, n, kc);
+            let id = format!("{m}x{k}x{n}");
+            g.bench_function(
+                BenchmarkId::new(format!("{}-kc{kc}", isa.name()), &id),
+                |bch| bch.iter(|| sgemm_packed(isa, &a, &pb, &mut c, m, &mut scratch)),
+            );
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_attention, bench_int8, bench_blocking);
 criterion_main!(benches);

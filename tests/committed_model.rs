@@ -111,7 +111,7 @@ fn committed_model_matches_pytorch() {
     assert_eq!(vis_same, total);
 }
 
-/// On AVX-512 CPUs every attention block of the committed bundles runs as one fused op
+/// On AVX-512 and AVX2 + FMA CPUs every attention block of the committed bundles runs as one fused op
 /// (`src/runtime/ops/attention.rs`; the full-size network's speed depends on it): `enc_depth` in
 /// the encoder, self- and cross-attention of both decoders (`4 x dec_depth`) in the decoder.
 /// Elsewhere (or with `POINTST3R_TRACT_MATMUL` / `POINTST3R_UNFUSED_ATTENTION` set) nothing is.
@@ -141,7 +141,7 @@ fn every_attention_block_is_fused() {
         };
         let off = |v: &str| std::env::var_os(v).is_some_and(|v| v != "0");
         let on = !off("POINTST3R_TRACT_MATMUL") && !off("POINTST3R_UNFUSED_ATTENTION");
-        let (enc, dec) = if Isa::detect() == Isa::Avx512 && on {
+        let (enc, dec) = if Isa::detect() != Isa::Scalar && on {
             (depth("enc_depth"), 4 * depth("dec_depth"))
         } else {
             (0, 0)

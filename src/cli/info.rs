@@ -20,6 +20,14 @@ pub struct InfoArgs {
     /// List every weighted layer with its precision.
     #[arg(long)]
     layers: bool,
+    /// Roofline: measure this core's f32 FMA peak (registers only), then time the encoder
+    /// and decoder (one thread, noise frames) and print each graph's GFLOP/s and its share
+    /// of the peak.
+    #[arg(long)]
+    bench: bool,
+    /// Timed runs per graph with --bench (the median is printed).
+    #[arg(long, default_value_t = 20, requires = "bench")]
+    runs: usize,
 }
 
 pub fn cmd_info(a: InfoArgs) -> Result<()> {
@@ -40,6 +48,18 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
             "available"
         } else {
             "not available (no AVX2 / AVX-512BW)"
+        }
+    );
+    let isa = pointst3r::runtime::kernels::sgemm::Isa::detect();
+    let forced = std::env::var_os("POINTST3R_TRACT_MATMUL").is_some_and(|v| v != "0");
+    println!(
+        "f32 matmul and attention kernels: {}",
+        match (isa, forced) {
+            (_, true) => "tract's (POINTST3R_TRACT_MATMUL is set)".to_string(),
+            (pointst3r::runtime::kernels::sgemm::Isa::Scalar, _) => {
+                "tract's (no AVX2 + FMA / AVX-512 here)".to_string()
+            }
+            (isa, _) => format!("ours ({}), attention fused", isa.name()),
         }
     );
     let dir = match &a.model {
@@ -148,6 +168,64 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
     }
     if let Some(w) = cpu.warning_for(&m.precision) {
         println!("\n{w}");
+    }
+    if a.bench {
+        roofline(&net, a.runs.max(1))?;
+    }
+    Ok(())
+}
+
+/// The `--bench` section: FMA peak, then per graph median ms, GFLOP/s and share of the peak.
+fn roofline(net: &Network, runs: usize) -> Result<()> {
+    use pointst3r::runtime::kernels::{peak, sgemm::Isa};
+    use std::time::{Duration, Instant};
+    let isa = Isa::detect();
+    let peak = peak::fma_peak_gflops(isa, 5, Duration::from_millis(200));
+    println!(
+        "\nroofline (one thread): f32 FMA peak {peak:.1} GFLOP/s ({} registers only, best of 5)",
+        isa.name()
+    );
+    let (w, h) = net.input_size();
+    let frame = |seed: u32| {
+        image::RgbImage::from_fn(w, h, |x, y| {
+            let v = (x.wrapping_mul(73) ^ y.wrapping_mul(151) ^ seed.wrapping_mul(97)) as u8;
+            image::Rgb([v, v.wrapping_mul(3), v.wrapping_add(91)])
+        })
+    };
+    let mut session = net.session()?;
+    let (f1, f2) = (frame(1), frame(2));
+    let t1 = net.encode_in(&mut session, &f1)?;
+    let t2 = net.encode_in(&mut session, &f2)?;
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let mut times = std::collections::BTreeMap::new();
+    let mut enc = Vec::new();
+    for _ in 0..runs + 2 {
+        let t = Instant::now();
+        std::hint::black_box(net.encode_in(&mut session, &f1)?);
+        enc.push(t.elapsed().as_secs_f64());
+    }
+    times.insert("encoder", median(enc[2..].to_vec()));
+    let mut dec = Vec::new();
+    for _ in 0..runs + 2 {
+        let t = Instant::now();
+        std::hint::black_box(net.decode_in(&mut session, &t1, &t2)?);
+        dec.push(t.elapsed().as_secs_f64());
+    }
+    times.insert("decoder", median(dec[2..].to_vec()));
+    for (graph, flops) in net.flops() {
+        let Some(&s) = times.get(graph) else {
+            continue;
+        };
+        let g = flops / s / 1e9;
+        println!(
+            "  {graph}: {:.2} GFLOP per run, median {:.1} ms of {runs}: {g:.1} GFLOP/s, {:.0} % of peak",
+            flops / 1e9,
+            s * 1e3,
+            100.0 * g / peak
+        );
     }
     Ok(())
 }

@@ -149,6 +149,30 @@ fn tract_settings() {
 }
 
 /// The matmul kernels (`OptMatMul ... with [kernel]`) and our fused ops in a plan.
+/// Floating-point and integer multiply-adds of one run of the plan, counted twice (a
+/// multiply and an add), from each node's own cost (tract's matmuls, ours, fused attention).
+fn plan_flops(plan: &Plan) -> f64 {
+    use tract_onnx::tract_core::internal::Cost;
+    let model = plan.model();
+    let mut total = 0f64;
+    for node in &model.nodes {
+        let facts: Vec<&TypedFact> = node
+            .inputs
+            .iter()
+            .filter_map(|o| model.outlet_fact(*o).ok())
+            .collect();
+        let Ok(costs) = node.op.cost(&facts) else {
+            continue;
+        };
+        for (c, n) in costs {
+            if let (Cost::FMA(_), Ok(v)) = (c, n.to_i64()) {
+                total += 2.0 * v as f64;
+            }
+        }
+    }
+    total
+}
+
 fn plan_kernels(plan: &Plan) -> std::collections::BTreeMap<String, usize> {
     let mut m = std::collections::BTreeMap::new();
     for node in &plan.model().nodes {
@@ -353,6 +377,19 @@ impl Network {
         ];
         if let Some(p) = &self.pointmap {
             out.push(("pointmap", plan_kernels(p)));
+        }
+        out
+    }
+
+    /// Per loaded graph: the FLOPs of one run (multiply-adds counted as two), from the
+    /// optimised plans' own costs. The roofline of `pointst3r info --bench`.
+    pub fn flops(&self) -> Vec<(&'static str, f64)> {
+        let mut out = vec![
+            ("encoder", plan_flops(&self.encoder)),
+            ("decoder", plan_flops(&self.decoder)),
+        ];
+        if let Some(p) = &self.pointmap {
+            out.push(("pointmap", plan_flops(p)));
         }
         out
     }

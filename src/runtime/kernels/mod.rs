@@ -3,6 +3,7 @@
 //! these kernels for tract's graphs are in [`super::ops`].
 
 pub mod i8gemm;
+pub mod peak;
 pub mod quant;
 pub mod sgemm;
 pub mod softmax;
@@ -35,8 +36,10 @@ pub(crate) mod testing {
     }
 
     /// Shapes with every tail: m not a multiple of MR or MC, k not of KC, n not of NR.
-    pub(crate) const SHAPES: [(usize, usize, usize); 6] = [
+    pub(crate) const SHAPES: [(usize, usize, usize); 8] = [
         (1, 1, 1),
+        (6, 40, 20),
+        (11, 17, 56),
         (5, 3, 7),
         (13, 257, 33),
         (37, 300, 45),

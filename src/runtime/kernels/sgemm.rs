@@ -16,30 +16,59 @@
 pub const MR: usize = 14;
 /// Columns of the weight micro-panel (two 16-lane vectors).
 pub const NR: usize = 32;
-/// K-block: a KC x NR weight panel is 32 KiB (L1), a KC x MR activation panel 14 KiB.
+/// K-block on AVX-512 CPUs: a KC x NR weight panel is 32 KiB and a KC x MR activation panel
+/// 14 KiB, together in a 48 KiB L1 (Sapphire Rapids). [`kc_for`] picks per ISA.
 pub const KC: usize = 256;
+/// K-block elsewhere: 16 + 7 KiB, inside a 32 KiB L1 (Zen 2, Skylake client, most ARM cores).
+pub const KC_SMALL_L1: usize = 128;
+
+/// The largest block of at most `max` rows that splits `k` into equal blocks (the last one
+/// shorter by less than the block count).
+pub fn even_kc(k: usize, max: usize) -> usize {
+    let blocks = k.div_ceil(max.max(1)).max(1);
+    k.div_ceil(blocks).max(1)
+}
+
+/// The K-block [`PackedB`] packs for on the CPU the kernels of `isa` run on.
+pub fn kc_for(isa: Isa) -> usize {
+    match isa {
+        Isa::Avx512 => KC,
+        _ => KC_SMALL_L1,
+    }
+}
 /// Activation rows per block (28 micro-panels): an MC x KC block is 392 KiB (L2).
 pub const MC: usize = 392;
 
-/// `B [k, n]` packed: per k-block of KC rows (the last may be shorter), per NR-column panel,
-/// `kc x NR` values, row after row (columns past `n` are zero).
+/// `B [k, n]` packed: per k-block of `kc` rows (the last may be shorter), per NR-column
+/// panel, `kc x NR` values, row after row (columns past `n` are zero).
 #[derive(Debug, Clone)]
 pub struct PackedB {
     pub k: usize,
     pub n: usize,
+    /// The K-block (rows per panel), [`kc_for`] this CPU unless packed with [`PackedB::with_kc`].
+    pub kc: usize,
     pub(crate) data: Vec<f32>,
 }
 
 impl PackedB {
-    /// Packs the row-major `b [k, n]`.
+    /// Packs the row-major `b [k, n]` with this CPU's K-block, evened out over `k` (k = 288
+    /// on a 128 K-block: three blocks of 96, not 128 + 128 + 32).
     pub fn new(b: &[f32], k: usize, n: usize) -> PackedB {
+        PackedB::with_kc(b, k, n, even_kc(k, kc_for(Isa::detect())))
+    }
+
+    /// Packs the row-major `b [k, n]` with K-blocks of `kc` rows (any `kc` > 0 gives the same
+    /// products; it only moves the cache blocking).
+    pub fn with_kc(b: &[f32], k: usize, n: usize, kc: usize) -> PackedB {
         assert_eq!(
             b.len(),
             k * n,
             "PackedB::new: {} values for {k} x {n}",
             b.len()
         );
+        assert!(kc > 0, "PackedB: a K-block of 0 rows");
         let mut p = PackedB::empty(k, n);
+        p.kc = kc;
         p.pack(
             b,
             Mat {
@@ -56,6 +85,7 @@ impl PackedB {
         PackedB {
             k,
             n,
+            kc: even_kc(k, kc_for(Isa::detect())),
             data: Vec::new(),
         }
     }
@@ -68,8 +98,8 @@ impl PackedB {
         self.data.resize(k * np * NR, 0.0);
         let data = &mut self.data;
         let mut off = 0;
-        for k0 in (0..k).step_by(KC) {
-            let kc = KC.min(k - k0);
+        for k0 in (0..k).step_by(self.kc) {
+            let kc = self.kc.min(k - k0);
             for p in 0..np {
                 let (c0, c1) = (p * NR, ((p + 1) * NR).min(n));
                 for kk in 0..kc {
@@ -94,7 +124,7 @@ impl PackedB {
 
     /// Panel `p` of the k-block starting at row `k0`.
     fn panel(&self, k0: usize, p: usize) -> &[f32] {
-        let kc = KC.min(self.k - k0);
+        let kc = self.kc.min(self.k - k0);
         let off = k0 * self.panels() * NR + p * kc * NR;
         &self.data[off..off + kc * NR]
     }
@@ -158,16 +188,52 @@ fn pack_a(
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
     Scalar,
+    /// AVX2 + FMA (16 ymm registers): the same packing, each 14 x 32 tile as 5 + 5 + 4 rows
+    /// by two 16-column halves.
+    Avx2,
     Avx512,
 }
 
 impl Isa {
+    /// The widest kernel this CPU runs: AVX-512F, else AVX2 with FMA, else scalar.
     pub fn detect() -> Isa {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return Isa::Avx512;
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx2;
+            }
         }
         Isa::Scalar
+    }
+
+    /// Whether this CPU runs `self`'s kernels (an AVX-512 CPU also runs the AVX2 ones).
+    pub fn available(self) -> bool {
+        match self {
+            Isa::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The name `pointst3r info` prints.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2 => "avx2+fma",
+            Isa::Avx512 => "avx512f",
+        }
     }
 }
 
@@ -238,11 +304,7 @@ pub fn sgemm(
         bias.is_none_or(|v| v.len() >= n),
         "sgemm: bias shorter than n"
     );
-    let isa = if isa == Isa::Avx512 && Isa::detect() == Isa::Avx512 {
-        Isa::Avx512
-    } else {
-        Isa::Scalar
-    };
+    let isa = if isa.available() { isa } else { Isa::Scalar };
     if k == 0 {
         for i in 0..m {
             let row = &mut c[c0 + i * ldc..c0 + i * ldc + n];
@@ -268,8 +330,8 @@ pub fn sgemm(
         }
         other => other,
     };
-    for k0 in (0..k).step_by(KC) {
-        let kc = KC.min(k - k0);
+    for k0 in (0..k).step_by(b.kc) {
+        let kc = b.kc.min(k - k0);
         let first = k0 == 0;
         for m0 in (0..m).step_by(MC) {
             let mc = MC.min(m - m0);
@@ -294,6 +356,10 @@ pub fn sgemm(
                         // `bp` kc * NR, and the tile's rows x cols elements of `c` are in
                         // bounds (checked inside before any access).
                         Isa::Avx512 => unsafe { avx512::kernel(kc, ap, bp, c, tile) },
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: AVX2 and FMA were detected just above (`available`); the
+                        // same bounds as the AVX-512 kernel, checked inside.
+                        Isa::Avx2 => unsafe { avx2::kernel(kc, ap, bp, c, tile) },
                         _ => kernel_scalar(kc, ap, bp, c, tile),
                     }
                 }
@@ -406,6 +472,124 @@ mod avx512 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Tile, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// Rows of the three sub-tiles of an MR = 14 row micro-panel: 5 x 16 takes 10 of the 16
+    /// ymm registers as accumulators (enough independent chains to cover the FMA latency on
+    /// two FMA pipes), two for the weights and one for the broadcast.
+    const SPLIT: [(usize, usize); 3] = [(0, 5), (5, 5), (10, 4)];
+
+    /// The 14 x 32 tile of [`super::kernel_scalar`] on AVX2 + FMA: each of its 5 + 5 + 4 row
+    /// sub-tiles by each 16-column half, all with the same fused multiply-adds in the same
+    /// k order as the scalar kernel (so bit-identical to it).
+    ///
+    /// # Safety
+    /// AVX2 and FMA must be available.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn kernel(kc: usize, ap: &[f32], bp: &[f32], c: &mut [f32], t: Tile) {
+        assert!(ap.len() >= kc * MR && bp.len() >= kc * NR);
+        assert!(t.rows <= MR && t.cols <= NR && t.rows > 0 && t.cols > 0);
+        assert!(t.off + (t.rows - 1) * t.ldc + t.cols <= c.len());
+        assert!(t.bias.is_none_or(|b| b.len() >= NR));
+        for (r0, n) in SPLIT {
+            if r0 >= t.rows {
+                break;
+            }
+            for h in 0..2 {
+                if 16 * h >= t.cols {
+                    break;
+                }
+                // SAFETY: AVX2 + FMA (this function's contract); r0 < rows and the asserts
+                // above bound every offset `sub` forms.
+                unsafe {
+                    match n {
+                        5 => sub::<5>(kc, ap, bp, c, &t, r0, h),
+                        _ => sub::<4>(kc, ap, bp, c, &t, r0, h),
+                    }
+                }
+            }
+        }
+    }
+
+    /// Rows `r0..r0 + R` (those below `t.rows`) by columns `16h..16h + 16` (those below
+    /// `t.cols`) of the tile.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; the bounds `kernel` asserts.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn sub<const R: usize>(
+        kc: usize,
+        ap: &[f32],
+        bp: &[f32],
+        c: &mut [f32],
+        t: &Tile,
+        r0: usize,
+        h: usize,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        let a = ap.as_ptr();
+        let b = bp.as_ptr();
+        for kk in 0..kc {
+            // SAFETY (all raw reads): kk < kc, r0 + R <= MR, 16h + 16 <= NR, and ap / bp
+            // hold kc * MR / kc * NR values.
+            let (b0, b1, ar) = unsafe {
+                let bk = b.add(kk * NR + 16 * h);
+                (
+                    _mm256_loadu_ps(bk),
+                    _mm256_loadu_ps(bk.add(8)),
+                    a.add(kk * MR + r0),
+                )
+            };
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let x = _mm256_set1_ps(unsafe { *ar.add(r) });
+                acc_r[0] = _mm256_fmadd_ps(x, b0, acc_r[0]);
+                acc_r[1] = _mm256_fmadd_ps(x, b1, acc_r[1]);
+            }
+        }
+        let cols = (t.cols - 16 * h).min(16);
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let mask = |n: usize| _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
+        let (n0, n1) = (cols.min(8), cols.saturating_sub(8));
+        let (m0, m1) = (mask(n0), mask(n1));
+        // SAFETY: the bias slice holds NR values (asserted in `kernel`).
+        let bias = t.bias.map(|bv| unsafe {
+            let p = bv.as_ptr().add(16 * h);
+            (_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8)))
+        });
+        let cp = c.as_mut_ptr();
+        for (r, acc_r) in acc.iter().enumerate().take(t.rows - r0) {
+            // SAFETY: row r0 + r < rows; lanes outside the masks are neither read nor written
+            // and the lanes inside are among the first `cols` elements of the row, in bounds
+            // by `kernel`'s assert.
+            unsafe {
+                let p = cp.add(t.off + (r0 + r) * t.ldc + 16 * h);
+                let (mut v0, mut v1) = (acc_r[0], acc_r[1]);
+                if !t.first {
+                    v0 = _mm256_add_ps(v0, _mm256_maskload_ps(p, m0));
+                    v1 = _mm256_add_ps(v1, _mm256_maskload_ps(p.add(8), m1));
+                } else if let Some((b0, b1)) = bias {
+                    v0 = _mm256_add_ps(v0, b0);
+                    v1 = _mm256_add_ps(v1, b1);
+                }
+                if n0 == 8 {
+                    _mm256_storeu_ps(p, v0);
+                } else {
+                    _mm256_maskstore_ps(p, m0, v0);
+                }
+                if n1 == 8 {
+                    _mm256_storeu_ps(p.add(8), v1);
+                } else if n1 > 0 {
+                    _mm256_maskstore_ps(p.add(8), m1, v1);
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -438,16 +622,63 @@ mod tests {
     /// multiply-adds, so bit-identical.
     #[test]
     fn avx512_matches_scalar_kernel() {
-        if Isa::detect() != Isa::Avx512 {
-            eprintln!("no AVX-512 on this CPU: only the scalar kernel is tested");
+        if !Isa::Avx512.available() {
+            eprintln!("no AVX-512 on this CPU: its kernel is not tested here");
             return;
         }
+        vector_matches_scalar(Isa::Avx512);
+    }
+
+    /// The AVX2 kernel against the scalar kernel, bit for bit (runs on every x86-64 CPU
+    /// since Haswell / Zen, AVX-512 ones included).
+    #[test]
+    fn avx2_matches_scalar_kernel() {
+        if !Isa::Avx2.available() {
+            eprintln!("no AVX2 + FMA on this CPU: its kernel is not tested here");
+            return;
+        }
+        vector_matches_scalar(Isa::Avx2);
+    }
+
+    #[test]
+    fn even_k_blocks() {
+        assert_eq!(even_kc(288, 128), 96);
+        assert_eq!(even_kc(256, 128), 128);
+        assert_eq!(even_kc(1024, 256), 256);
+        assert_eq!(even_kc(100, 128), 100);
+        assert_eq!(even_kc(257, 256), 129);
+        assert_eq!(even_kc(0, 128), 1);
+        for k in 1..600 {
+            let kc = even_kc(k, 128);
+            assert!(
+                kc <= 128 && k.div_ceil(kc) == k.div_ceil(128),
+                "k {k}: kc {kc}"
+            );
+        }
+    }
+
+    #[test]
+    fn detect_picks_an_available_kernel() {
+        assert!(Isa::detect().available());
+        assert!(Isa::Scalar.available());
+        if Isa::detect() == Isa::Avx512 {
+            assert!(Isa::Avx2.available());
+        }
+    }
+
+    fn vector_matches_scalar(isa: Isa) {
+        for kc in [KC, KC_SMALL_L1, 7] {
+            vector_matches_scalar_kc(isa, kc);
+        }
+    }
+
+    fn vector_matches_scalar_kc(isa: Isa, kc: usize) {
         for (i, &(m, k, n)) in SHAPES.iter().enumerate() {
             let (a, b) = (noise(m * k, i as u32), noise(k * n, 100 + i as u32));
-            let pb = PackedB::new(&b, k, n);
+            let pb = PackedB::with_kc(&b, k, n, kc);
             let (mut c0, mut c1) = (vec![f32::NAN; m * n], vec![f32::NAN; m * n]);
             sgemm_packed(Isa::Scalar, &a, &pb, &mut c0, m, &mut Vec::new());
-            sgemm_packed(Isa::Avx512, &a, &pb, &mut c1, m, &mut Vec::new());
+            sgemm_packed(isa, &a, &pb, &mut c1, m, &mut Vec::new());
             assert_eq!(c0, c1, "{m}x{k}x{n}");
             // With a bias, into a wider output (row stride n + 3).
             let bias = noise(n, 9);
@@ -469,7 +700,7 @@ mod tests {
                 &mut Vec::new(),
             );
             sgemm(
-                Isa::Avx512,
+                isa,
                 &a,
                 am,
                 &pb,

@@ -426,8 +426,10 @@ mod tests {
 
     #[test]
     fn fused_matches_unfused_and_tract() -> TractResult<()> {
-        if Isa::detect() != Isa::Avx512 {
-            eprintln!("no AVX-512 here: swap_matmuls keeps tract's kernels, nothing to fuse");
+        if Isa::detect() == Isa::Scalar {
+            eprintln!(
+                "no AVX2 / AVX-512 here: swap_matmuls keeps tract's kernels, nothing to fuse"
+            );
             return Ok(());
         }
         // Rows past one block and a partial last block (250 = 2 x 112 + 26), key counts not a
@@ -473,7 +475,7 @@ mod tests {
 
     #[test]
     fn other_chains_are_left_alone() -> TractResult<()> {
-        if Isa::detect() != Isa::Avx512 {
+        if Isa::detect() == Isa::Scalar {
             return Ok(());
         }
         let cases = [

@@ -12,7 +12,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
-use crate::runtime::kernels::sgemm::{sgemm, Isa, Mat, PackedB, KC, MC, MR, NR};
+use crate::runtime::kernels::sgemm::{even_kc, kc_for, sgemm, Isa, Mat, PackedB, MC, MR, NR};
 
 /// How a (batched) product lies in its tensors: `out[b.., i, j] = sum_kk x[b.., i, kk] *
 /// w[b.., kk, j]`, every axis given by its stride in each tensor (row-major elements).
@@ -83,7 +83,7 @@ impl Op for StridedMatMul {
     fn info(&self) -> TractResult<Vec<String>> {
         let p = &self.plan;
         Ok(vec![format!(
-            "m: {} k: {} n: {} batch: {} weights: {}{} ({:?}, MR {MR} NR {NR} KC {KC} MC {MC})",
+            "m: {} k: {} n: {} batch: {} weights: {}{} ({:?}, MR {MR} NR {NR} KC {} MC {MC})",
             p.m,
             p.k,
             p.n,
@@ -98,7 +98,10 @@ impl Op for StridedMatMul {
             } else {
                 ""
             },
-            self.isa
+            self.isa,
+            self.weights
+                .as_ref()
+                .map_or(even_kc(p.k, kc_for(self.isa)), |w| w.kc)
         )])
     }
     op_as_typed_op!();
@@ -134,6 +137,7 @@ impl EvalOp for StridedMatMul {
                 let mut dynamic = PackedB {
                     k: p.k,
                     n: p.n,
+                    kc: even_kc(p.k, kc_for(self.isa)),
                     data: std::mem::take(bbuf),
                 };
                 let w = match &self.weights {
@@ -385,13 +389,13 @@ fn fusable_bias(
 }
 
 /// Swaps every f32 EinSum [`plan`] accepts for a [`StridedMatMul`] (a constant second
-/// operand without batch axes packed now), on CPUs with AVX-512; elsewhere tract's kernels
-/// stay. Run on the decluttered model, before codegen. Patches go in batches so the replaced
+/// operand without batch axes packed now), on CPUs with AVX-512 or AVX2 + FMA; elsewhere
+/// tract's kernels stay. Run on the decluttered model, before codegen. Patches go in batches so the replaced
 /// weights are freed as the packed ones are made (peak memory: the weights plus one batch).
 /// Returns how many were swapped.
 pub fn swap_matmuls(model: &mut TypedModel) -> TractResult<usize> {
     let isa = Isa::detect();
-    if isa != Isa::Avx512 || std::env::var_os("POINTST3R_TRACT_MATMUL").is_some_and(|v| v != "0") {
+    if isa == Isa::Scalar || std::env::var_os("POINTST3R_TRACT_MATMUL").is_some_and(|v| v != "0") {
         return Ok(0);
     }
     const BATCH_BYTES: usize = 256 << 20;
@@ -531,7 +535,7 @@ mod tests {
             };
             let mut ours = build()?;
             let swapped = swap_matmuls(&mut ours)?;
-            if Isa::detect() == Isa::Avx512 {
+            if Isa::detect() != Isa::Scalar {
                 assert_eq!(swapped, 1, "{expr}");
             }
             let xlen: usize = xshape.iter().product();
