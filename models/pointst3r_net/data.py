@@ -302,14 +302,44 @@ def crop_window(rng, box, out_w, out_h, crop_w, crop_h):
     return (cx0, cy0, cx0 + cw, cy0 + ch)
 
 
+def jitter_box(rng, box, W, H, out_w, out_h, shift: float, scale_jitter: float):
+    """`box` (source pixels, shown at out_w x out_h model pixels) moved by up to `shift` model
+    pixels in x and y (uniform, continuous) and scaled about its centre by a factor in
+    [1/scale_jitter, scale_jitter] (log-uniform), then moved back inside the W x H frame (a box
+    larger than the frame is shrunk to fit, keeping its aspect)."""
+    x0, y0, x1, y1 = box
+    bw, bh = x1 - x0, y1 - y0
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    if shift > 0:
+        cx += rng.uniform(-shift, shift) * bw / out_w
+        cy += rng.uniform(-shift, shift) * bh / out_h
+    if scale_jitter > 1:
+        f = float(np.exp(rng.uniform(-np.log(scale_jitter), np.log(scale_jitter))))
+        bw, bh = bw * f, bh * f
+    g = min(1.0, W / bw, H / bh)
+    bw, bh = bw * g, bh * g
+    cx = min(max(cx, bw / 2), W - bw / 2)
+    cy = min(max(cy, bh / 2), H - bh / 2)
+    return (cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2)
+
+
 def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=None, ij=None, crop=None,
-              stride_weights="linear", teacher=None) -> dict:
+              stride_weights="linear", teacher=None, shift: float = 0.0, scale_jitter: float = 1.0,
+              same_frame: float = 0.0) -> dict:
     """One training pair at out_w x out_h, or with crop=(cw, ch) a cw x ch window at the same
-    scale, over the same region of both frames (the token grid shrinks; RoPE is relative)."""
+    scale, over the same region of both frames (the token grid shrinks; RoPE is relative).
+    With `shift` / `scale_jitter` (crops only) view 2's window is moved by up to `shift` model
+    pixels and scaled by up to `scale_jitter` against view 1's (`jitter_box`): without them a
+    still camera makes the identity the right answer for most pixels, and a patch-16 network
+    never sees the sub-patch shifts it must be equivariant to. With probability `same_frame`
+    view 2 is view 1's frame again (with a shift: a pure translation and scaling of one image,
+    the cleanest lesson in equivariance)."""
     vid = vid if vid is not None else ds.videos[int(rng.integers(len(ds.videos)))]
     a = ds.annotations(vid)
     T = a["depth"].shape[0]
     i, j = ij if ij is not None else sample_pair(rng, T, strides, stride_weights)
+    if same_frame > 0 and ij is None and rng.random() < same_frame:
+        j = i
     views, boxes = [], []
     shared = None
     for t in (i, j):
@@ -320,7 +350,11 @@ def load_pair(ds: SynthDataset, rng, out_w, out_h, strides, augment=True, vid=No
         if crop is not None:
             if shared is None:
                 shared = crop_window(rng, random_box(rng, W, H, out_w, out_h, augment), out_w, out_h, *crop)
-            box = shared
+                box = shared
+            else:
+                box = shared
+                if shift > 0 or scale_jitter > 1:
+                    box = jitter_box(rng, shared, W, H, crop[0], crop[1], shift, scale_jitter)
             v = make_view(rgb, a["depth"][t], a["object_id"][t], a["intrinsics"][t], a["extrinsics_w2c"][t],
                           a["object_poses"][t], box, crop[0], crop[1])
             if augment:

@@ -32,16 +32,18 @@ DEFAULT_STRIDES = "10,30,50,70,90,110,130,150,170"
 
 
 def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop=None, stride_weights="linear",
-               teacher=None):
+               teacher=None, shift=0.0, scale_jitter=1.0, same_frame=0.0):
     items = []
     for b in range(batch_size):
         if fixed is not None:
             vid, i, j = fixed[b % len(fixed)]
             items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, vid=vid, ij=(i, j),
-                                   crop=crop, stride_weights=stride_weights, teacher=teacher))
+                                   crop=crop, stride_weights=stride_weights, teacher=teacher, shift=shift,
+                                   scale_jitter=scale_jitter, same_frame=same_frame))
         else:
             items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, crop=crop,
-                                   stride_weights=stride_weights, teacher=teacher))
+                                   stride_weights=stride_weights, teacher=teacher, shift=shift,
+                                   scale_jitter=scale_jitter, same_frame=same_frame))
     img1 = torch.from_numpy(np.stack([it["img1"] for it in items])).permute(0, 3, 1, 2)
     img2 = torch.from_numpy(np.stack([it["img2"] for it in items])).permute(0, 3, 1, 2)
     batch = {"img1": normalise_image(img1), "img2": normalise_image(img2)}
@@ -200,6 +202,12 @@ def train(args) -> dict:
         b0 = make_batch(ds, rng0, cfg, args.batch, strides, augment=False)
         fixed = b0["meta"]
     crop = parse_crop(args.crop, cfg)
+    if not args.shift >= 0:
+        raise SystemExit(f"error: --shift {args.shift}: must be at least 0 (model pixels)")
+    if not args.scale_jitter >= 1:
+        raise SystemExit(f"error: --scale-jitter {args.scale_jitter}: must be at least 1")
+    if not 0 <= args.same_frame <= 1:
+        raise SystemExit(f"error: --same-frame {args.same_frame}: must be a share in [0, 1]")
     teacher = None
     if args.teacher:
         from .teacher import TeacherMaps
@@ -214,7 +222,8 @@ def train(args) -> dict:
         rng = np.random.default_rng([args.seed, step])
         c, _ = step_plan(step, args, crop)
         b = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed,
-                       crop=c, stride_weights=args.stride_weights, teacher=teacher)
+                       crop=c, stride_weights=args.stride_weights, teacher=teacher, shift=args.shift,
+                       scale_jitter=args.scale_jitter, same_frame=args.same_frame)
         return rng, b
 
     net.train()
@@ -325,6 +334,13 @@ def build_parser():
     ap.add_argument("--crop", default="", help="train the first --crop-steps steps on WxH windows at the model's "
                     "scale (e.g. 128x96), the same region of both frames; full-size views after")
     ap.add_argument("--crop-steps", type=int, default=0)
+    ap.add_argument("--shift", type=float, default=0.0,
+                    help="crop steps: move view 2's window by up to this many model pixels against view 1's "
+                         "(uniform in x and y; sub-patch shifts the network must be equivariant to)")
+    ap.add_argument("--scale-jitter", type=float, default=1.0,
+                    help="crop steps: scale view 2's window by a factor in [1/F, F] against view 1's")
+    ap.add_argument("--same-frame", type=float, default=0.0,
+                    help="share of pairs whose view 2 is view 1's frame again (with --shift: pure translations)")
     ap.add_argument("--pointmap-every", type=int, default=1,
                     help="run the DPT pointmap heads and their regression loss every N-th step (0: never); "
                          "the other steps train matching and visibility only")

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pointst3r_net.config import get_config
-from pointst3r_net.data import DataError, SynthDataset, crop_window, load_pair, pack_dataset, sample_pair
+from pointst3r_net.data import DataError, SynthDataset, crop_window, jitter_box, load_pair, pack_dataset, sample_pair
 from pointst3r_net.model import build_model
 from pointst3r_net.train import dyn_ratio_at, make_batch, parse_crop, step_plan, train
 from synth_fixture import write_dataset
@@ -75,6 +75,44 @@ def test_crop_pairs_share_the_window(data):
         assert tg["pts1"].shape == (32, 32, 3) and tg["vis1"].shape == (32, 32)
         if len(tg["m1"]):
             assert tg["m1"].max() < 32 * 32 and tg["m2"].max() < 32 * 32
+
+
+def test_shifted_crops(data):
+    """--shift / --scale-jitter: view 2's window moves (and scales) against view 1's, stays
+    inside the frame, and the supervision follows it: the same frame twice with view 2's
+    window moved by d model pixels maps every pixel by exactly d."""
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        b = jitter_box(rng, (10.0, 8.0, 42.0, 40.0), 64, 48, 32, 32, 12.0, 1.3)
+        assert -1e-9 <= b[0] < b[2] <= 64 + 1e-9 and -1e-9 <= b[1] < b[3] <= 48 + 1e-9
+        np.testing.assert_allclose((b[2] - b[0]) / (b[3] - b[1]), 1.0)
+        assert 32 / 1.3 - 1e-6 <= b[2] - b[0] <= 32 * 1.3 + 1e-6
+    # no jitter: the box itself
+    assert jitter_box(rng, (10.0, 8.0, 42.0, 40.0), 64, 48, 32, 32, 0.0, 1.0) == (10.0, 8.0, 42.0, 40.0)
+    # a box larger than the frame shrinks to fit
+    b = jitter_box(rng, (0.0, 0.0, 64.0, 48.0), 64, 48, 64, 48, 0.0, 2.0)
+    assert b[2] - b[0] <= 64 + 1e-9 and b[3] - b[1] <= 48 + 1e-9
+    ds = SynthDataset(data)
+    moved = 0
+    for seed in range(6):
+        tg = load_pair(ds, np.random.default_rng(seed), 64, 48, [1], augment=False, vid=ds.videos[0], ij=(2, 2),
+                       crop=(32, 32), shift=6.0)
+        m1xy = np.stack([tg["m1"] % 32, tg["m1"] // 32], 1) + 0.5
+        d = tg["m2xy"] - m1xy
+        assert len(d) > 100
+        # one rigid shift for every pixel, at most 6 model pixels per axis
+        np.testing.assert_allclose(d, np.broadcast_to(d[0], d.shape), atol=1e-3)
+        assert np.abs(d[0]).max() <= 6 + 1e-6
+        moved += np.abs(d[0]).max() > 0.5
+        # and the colours agree at the matches
+        c1 = tg["img1"].reshape(-1, 3)[tg["m1"]].astype(float)
+        c2 = tg["img2"].reshape(-1, 3)[tg["m2"]].astype(float)
+        assert np.median(np.abs(c1 - c2).max(axis=1)) < 30
+    assert moved >= 4
+    # off by default: the shared window (same randomness as before the option existed)
+    a = load_pair(ds, np.random.default_rng(1), 64, 48, [1, 3], augment=True, crop=(32, 32))
+    b = load_pair(ds, np.random.default_rng(1), 64, 48, [1, 3], augment=True, crop=(32, 32), shift=0.0)
+    np.testing.assert_array_equal(a["m2xy"], b["m2xy"])
 
 
 def test_stride_weights():
@@ -191,3 +229,51 @@ def test_train_only_leaves_the_rest_unchanged(data, tmp_path):
     assert changed and all(".dpt." in k for k in changed), changed
     with pytest.raises(SystemExit, match="matches no parameter"):
         train(_args(data, tmp_path / "none", "--steps", "1", "--train-only", "no_such_module"))
+
+
+def test_shift_probe_scores_a_known_answer(data):
+    """tools/shift_probe.py: a tracker that matches exactly scores 100 % at every shift, one
+    that never moves scores 0 % at every non-zero shift (with median error = the shift)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("shift_probe", Path(__file__).parents[1] / "tools" / "shift_probe.py")
+    sp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sp)
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(sp.shifted(img, 5)[:, 5:], img[:, :-5])
+    assert not sp.shifted(img, 5)[:, :5].any()
+
+    class Exact(torch.nn.Module):
+        """View 1's descriptors are one-hot per pixel; each view-2 pixel gets the one-hot of the
+        view-1 pixel with its colour (noise colours are unique), so matching is exact; `still`
+        describes view 2 as view 1 itself (a tracker that never moves)."""
+
+        def __init__(self, still: bool):
+            super().__init__()
+            self.still = still
+
+        def forward(self, i1, i2, pointmap=False):
+            H, W = i1.shape[-2:]
+            a = i1[0].permute(1, 2, 0).reshape(H * W, 3)
+            b = (i1 if self.still else i2)[0].permute(1, 2, 0).reshape(H * W, 3)
+            # exact match via a distance code: descriptor j of view 2 = e_{index of its colour in view 1}
+            idx = {tuple(np.round(v.numpy(), 4)): k for k, v in enumerate(a)}
+            d1 = torch.eye(H * W)
+            d2 = torch.zeros(H * W, H * W)
+            for k, v in enumerate(b):
+                j = idx.get(tuple(np.round(v.numpy(), 4)))
+                if j is not None:
+                    d2[k, j] = 1.0
+                else:
+                    d2[k, 0] = -1.0
+            return {"desc1": d1.reshape(1, H, W, H * W), "desc2": d2.reshape(1, H, W, H * W)}
+
+    exact = sp.probe(Exact(False), [img], [0, 3, 8], step=12)
+    still = sp.probe(Exact(True), [img], [0, 3, 8], step=12)
+    for dx in (0, 3, 8):
+        assert exact[dx]["lt1"] == 1.0 and exact[dx]["median"] == 0.0
+    assert still[0]["lt1"] == 1.0
+    for dx in (3, 8):
+        assert still[dx]["lt2"] == 0.0 and still[dx]["median"] == dx
