@@ -2,6 +2,11 @@
 //! 1 to 1024 queries, every kernel this CPU has (the scalar one is the naive baseline), and a
 //! streaming read of the same bytes as the machine's memory-bandwidth reference.
 //!
+//! Group `decode`: what `--decode viterbi` adds per target frame at 256x192 and 256 queries
+//! (a 16 x 16 grid), in its two parts, on real cosine maps (the committed model on two frames
+//! of the README clip): the whole maps (`Matcher::score_maps`, 32 blocks of 8 queries) and
+//! the non-maximum-suppressed peak search over them (`tracker::decode::peaks`, k = 24).
+//!
 //! `cargo bench --bench matcher`; the "GiB/s" criterion prints for a matcher run counts the
 //! map bytes it streams (once per block of 8 queries): compare with `stream/read`.
 
@@ -67,5 +72,79 @@ fn bench(cr: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+fn bench_decode(cr: &mut Criterion) {
+    use pointst3r::tracker::decode::peaks;
+    use pointst3r::{Bundle, Network};
+    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let dir = root.join("models/pointst3r-small");
+    let Ok(bundle) = Bundle::open(&dir) else {
+        eprintln!("decode bench SKIPPED: no bundle at {}", dir.display());
+        return;
+    };
+    // Real cosine maps: the committed model on two frames of the README clip, 4 frames apart.
+    let net = Network::load(&bundle).unwrap();
+    let load = |i: u32| {
+        image::open(root.join(format!("assets/clip/{i:05}.jpg")))
+            .unwrap()
+            .to_rgb8()
+    };
+    let (f1, f2) = (load(0), load(4));
+    let out = net
+        .decode(&net.encode(&f1).unwrap(), &net.encode(&f2).unwrap())
+        .unwrap();
+    let (w, h) = net.input_size();
+    let (w, h) = (w as usize, h as usize);
+    let c = net.desc_dim();
+    let planar = |d: &[f32]| -> Vec<f32> {
+        if net.planar() {
+            d.to_vec()
+        } else {
+            (0..c * h * w)
+                .map(|i| d[(i % (h * w)) * c + i / (h * w)])
+                .collect()
+        }
+    };
+    let (d1, d2) = (planar(out.desc1()), planar(out.desc2()));
+    let (map1, map2) = (
+        DescMap::new(&d1, c, h, w).unwrap(),
+        DescMap::new(&d2, c, h, w).unwrap(),
+    );
+    let (n, k) = (256usize, 24usize);
+    let mut m = Matcher::new(n, c, 1).unwrap();
+    for i in 0..n {
+        // a 16 x 16 grid of queries over the frame
+        let (x, y) = ((i % 16) * w / 16 + w / 32, (i / 16) * h / 16 + h / 32);
+        map1.sample(x as f32, y as f32, m.query_mut(i)).unwrap();
+    }
+    m.normalise(n).unwrap();
+    // All 256 maps kept for the peak bench; the score bench writes one block's 8 maps at a
+    // time into the same buffer, as the tracker does.
+    let mut maps = vec![0f32; n * w * h];
+    let mut block = vec![0f32; BLOCK * w * h];
+    let mut g = cr.benchmark_group("decode");
+    g.sample_size(10);
+    g.bench_function("score_maps/256q", |b| {
+        b.iter(|| {
+            for b0 in (0..n).step_by(BLOCK) {
+                let hw = w * h;
+                m.score_maps(&map2, b0, BLOCK, &mut maps[b0 * hw..(b0 + BLOCK) * hw])
+                    .unwrap();
+            }
+        })
+    });
+    let mut out = Vec::with_capacity(k);
+    g.bench_function("peaks/256q", |b| {
+        b.iter(|| {
+            let mut total = 0;
+            for q in 0..n {
+                peaks(&maps[q * w * h..(q + 1) * w * h], w, h, k, &mut out);
+                total += out.len();
+            }
+            total
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_decode);
 criterion_main!(benches);

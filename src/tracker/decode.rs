@@ -435,6 +435,70 @@ mod tests {
         }
     }
 
+    /// The peak search against the definition, pixel by pixel: every
+    /// pixel at least each 3x3 neighbour (ties to the lower index), best first, ties to the
+    /// lower index, the first k; on maps with plateaus (quantised scores), NaNs, one-pixel
+    /// and narrow maps.
+    #[test]
+    fn peaks_match_the_definition() {
+        let mut seed = 11u64;
+        for &(w, h) in &[
+            (1usize, 1usize),
+            (5, 4),
+            (16, 3),
+            (37, 23),
+            (64, 9),
+            (3, 40),
+        ] {
+            for levels in [0u32, 4, 50] {
+                for k in [1usize, 3, 24] {
+                    let v: Vec<f32> = (0..w * h)
+                        .map(|_| {
+                            let x = lcg(&mut seed);
+                            if x < 0.02 {
+                                f32::NAN
+                            } else if levels > 0 {
+                                (x * levels as f32).floor() / levels as f32
+                            } else {
+                                x
+                            }
+                        })
+                        .collect();
+                    let mut want: Vec<(u32, f32)> = (0..w * h)
+                        .filter(|&p| {
+                            let s = v[p];
+                            if s.is_nan() {
+                                return false;
+                            }
+                            let (x, y) = ((p % w) as i64, (p / w) as i64);
+                            (-1..=1i64).all(|dy| {
+                                (-1..=1i64).all(|dx| {
+                                    let (xx, yy) = (x + dx, y + dy);
+                                    if (dx, dy) == (0, 0)
+                                        || xx < 0
+                                        || yy < 0
+                                        || xx >= w as i64
+                                        || yy >= h as i64
+                                    {
+                                        return true;
+                                    }
+                                    let q = (yy * w as i64 + xx) as usize;
+                                    !(v[q] > s || (v[q] == s && q < p))
+                                })
+                            })
+                        })
+                        .map(|p| (p as u32, v[p]))
+                        .collect();
+                    want.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+                    want.truncate(k);
+                    let mut got = Vec::new();
+                    peaks(&v, w, h, k, &mut got);
+                    assert_eq!(got, want, "{w}x{h} levels {levels} k {k}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn params_are_checked() {
         assert!(ViterbiParams::default().validate().is_ok());
