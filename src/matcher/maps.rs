@@ -4,14 +4,12 @@
 //! dot product, then the product with `1 / sqrt(norm)`), so a map's argmax is the top-1 of
 //! [`Matcher::top_k`](super::Matcher::top_k), bit for bit.
 //!
-//! One generic body, tiled over pixels so a tile's accumulators stay in L1 and the compiler
-//! vectorises across pixels; compiled once per ISA (`target_feature`), with the per-pixel
+//! One generic body, register-blocked over `V` pixels by the block's queries (8 pixels for
+//! AVX2 and NEON, 16 for AVX-512) so the compiler vectorises across pixels and keeps every
+//! accumulator in a register; compiled once per ISA (`target_feature`), with the per-pixel
 //! scalar reference beside it. Every variant gives the scalar reference's bits (tested).
 
 use super::{DescMap, Isa, BLOCK};
-
-/// Pixels per tile.
-const TILE: usize = 128;
 
 /// Scores every pixel of `map` for the `nb` (<= [`BLOCK`]) normalised queries in `q`
 /// (`[nb, C]`) into `out` (`[nb, H*W]`). Returns false if the map has a non-finite value.
@@ -26,18 +24,19 @@ pub(super) fn maps(isa: Isa, map: &DescMap, q: &[f32], nb: usize, out: &mut [f32
             debug_assert!(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"));
             // SAFETY: `Matcher::with_isa` only accepts `Isa::Avx2Fma` when the CPU reports
             // AVX2 and FMA.
-            unsafe { tiled_avx2(map, q, nb, out) }
+            unsafe { blocked_avx2(map, q, nb, out) }
         }
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => {
             debug_assert!(is_x86_feature_detected!("avx512f"));
             // SAFETY: `Matcher::with_isa` only accepts `Isa::Avx512` when the CPU reports
             // AVX-512F.
-            unsafe { tiled_avx512(map, q, nb, out) }
+            unsafe { blocked_avx512(map, q, nb, out) }
         }
-        // aarch64 has fused multiply-add in its base ISA: the plain build vectorises.
+        // aarch64 has fused multiply-add in its base ISA: the plain build vectorises (NEON's
+        // 32 registers hold 8 queries x 8 pixels of accumulators).
         #[allow(unreachable_patterns)]
-        _ => tiled(map, q, nb, out),
+        _ => blocked_nb::<8>(map, q, nb, out),
     }
 }
 
@@ -64,54 +63,90 @@ fn reference(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
     finite
 }
 
-/// The tiled body every vector variant compiles (inlined into each `target_feature` wrapper).
+/// Register-blocked body: `V` pixels at a time with all `NB` queries' accumulators (and the
+/// pixel norms) held across the channel loop, so each map value is loaded once per block
+/// and no accumulator goes through memory (a pixel-tiled loop stores one per multiply-add).
+/// The per-pixel operations are the reference's, in its order; pixels past the last whole
+/// `V` run through the reference.
 #[inline(always)]
-fn tiled(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
+fn blocked<const NB: usize, const V: usize>(map: &DescMap, q: &[f32], out: &mut [f32]) -> bool {
     let (c, hw, data) = (map.channels(), map.pixels(), map.data());
     let mut finite = true;
-    let mut p0 = 0;
-    while p0 < hw {
-        let len = TILE.min(hw - p0);
-        let mut nrm = [0.0f32; TILE];
-        let mut acc = [[0.0f32; TILE]; BLOCK];
+    let full = hw / V * V;
+    let mut p = 0;
+    while p < full {
+        let mut nrm = [0.0f32; V];
+        let mut acc = [[0.0f32; V]; NB];
         for ch in 0..c {
-            let t = &data[ch * hw + p0..ch * hw + p0 + len];
-            for (n, &v) in nrm[..len].iter_mut().zip(t) {
+            let t: &[f32; V] = data[ch * hw + p..ch * hw + p + V].try_into().unwrap();
+            for (n, &v) in nrm.iter_mut().zip(t) {
                 *n = v.mul_add(v, *n);
             }
-            for (b, a) in acc[..nb].iter_mut().enumerate() {
+            for (b, a) in acc.iter_mut().enumerate() {
                 let qb = q[b * c + ch];
-                for (a, &v) in a[..len].iter_mut().zip(t) {
+                for (a, &v) in a.iter_mut().zip(t) {
                     *a = qb.mul_add(v, *a);
                 }
             }
         }
-        let mut inv = [0.0f32; TILE];
-        for (i, &n) in inv[..len].iter_mut().zip(&nrm[..len]) {
+        let mut inv = [0.0f32; V];
+        for (i, &n) in inv.iter_mut().zip(&nrm) {
             finite &= n <= f32::MAX;
             *i = if n > 0.0 { 1.0 / n.sqrt() } else { 0.0 };
         }
-        for (b, a) in acc[..nb].iter().enumerate() {
-            let o = &mut out[b * hw + p0..b * hw + p0 + len];
-            for ((o, &a), &i) in o.iter_mut().zip(&a[..len]).zip(&inv[..len]) {
+        for (b, a) in acc.iter().enumerate() {
+            let o = &mut out[b * hw + p..b * hw + p + V];
+            for ((o, &a), &i) in o.iter_mut().zip(a).zip(&inv) {
                 *o = a * i;
             }
         }
-        p0 += len;
+        p += V;
+    }
+    for p in full..hw {
+        let mut acc = [0.0f32; NB];
+        let mut nrm = 0.0f32;
+        for ch in 0..c {
+            let t = data[ch * hw + p];
+            nrm = t.mul_add(t, nrm);
+            for (b, a) in acc.iter_mut().enumerate() {
+                *a = q[b * c + ch].mul_add(t, *a);
+            }
+        }
+        finite &= nrm <= f32::MAX;
+        let inv = if nrm > 0.0 { 1.0 / nrm.sqrt() } else { 0.0 };
+        for (b, a) in acc.iter().enumerate() {
+            out[b * hw + p] = a * inv;
+        }
     }
     finite
 }
 
+/// [`blocked`] for a run-time block size (one instance per size, so the accumulators are
+/// registers).
+#[inline(always)]
+fn blocked_nb<const V: usize>(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
+    match nb {
+        1 => blocked::<1, V>(map, q, out),
+        2 => blocked::<2, V>(map, q, out),
+        3 => blocked::<3, V>(map, q, out),
+        4 => blocked::<4, V>(map, q, out),
+        5 => blocked::<5, V>(map, q, out),
+        6 => blocked::<6, V>(map, q, out),
+        7 => blocked::<7, V>(map, q, out),
+        _ => blocked::<BLOCK, V>(map, q, out),
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tiled_avx2(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
-    tiled(map, q, nb, out)
+unsafe fn blocked_avx2(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
+    blocked_nb::<8>(map, q, nb, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn tiled_avx512(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
-    tiled(map, q, nb, out)
+unsafe fn blocked_avx512(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
+    blocked_nb::<16>(map, q, nb, out)
 }
 
 #[cfg(test)]
@@ -156,9 +191,13 @@ mod tests {
                     assert!(maps(isa, &map, &q, nb, &mut got));
                     assert_eq!(bits(&got), bits(&want), "{} c {c} nb {nb}", isa.name());
                 }
-                let mut plain = vec![f32::NAN; nb * h * w];
-                tiled(&map, &q, nb, &mut plain);
-                assert_eq!(bits(&plain), bits(&want));
+                type Body = fn(&DescMap, &[f32], usize, &mut [f32]) -> bool;
+                let bodies: [(usize, Body); 2] = [(8, blocked_nb::<8>), (16, blocked_nb::<16>)];
+                for (v, got) in bodies {
+                    let mut b = vec![f32::NAN; nb * h * w];
+                    assert!(got(&map, &q, nb, &mut b));
+                    assert_eq!(bits(&b), bits(&want), "blocked by {v}, nb {nb}");
+                }
                 assert_eq!(want[3], 0.0);
             }
         }
