@@ -105,7 +105,8 @@ const char *pt3_last_error(void);
  * Opens and loads a model bundle.
  *
  * `path`: the bundle folder (holding model.json), or NULL for the committed default model
- * (`$POINTST3R_MODEL`, else models/pointst3r-small of the source tree) at `precision`
+ * (`$POINTST3R_MODEL`, else models/pointst3r-small beside the executable, in its prefix's
+ * share/pointst3r, in the current folder or in the source tree) at `precision`
  * ("fp32", "fp16", "int8"; NULL = fp32; ignored when `path` is given). `three_d` non-zero
  * also loads the pointmap graph (needed by trackers with 3D on). On success `*out` holds the
  * model; free it with [`pt3_model_free`].

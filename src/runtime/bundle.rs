@@ -109,10 +109,18 @@ pub fn aspect_warning((fw, fh): (u32, u32), (w, h): (u32, u32)) -> Option<String
 }
 
 /// The committed default bundle at `precision` (`"fp32"`, `"fp16"` or `"int8"`; `None` is
-/// fp32): for fp32 `$POINTST3R_MODEL` if set, else `models/pointst3r-small` (`-fp16`, `-int8`
-/// for the variants) of the source tree this crate was built from, else of the current folder.
-/// Every front end (the CLI, the Python package, the C library) finds the model this way.
+/// fp32). For fp32 `$POINTST3R_MODEL` if set; otherwise the first of [`default_roots`] that
+/// holds `pointst3r-small` (`-fp16`, `-int8` for the variants): beside the executable, in
+/// its installation prefix, in the current folder, then in the source tree this crate was
+/// built from. The error names every place looked. Every front end (the CLI, the Python
+/// package, the C library) finds the model this way.
 pub fn default_dir(precision: Option<&str>) -> Result<PathBuf> {
+    default_dir_in(precision, &default_roots())
+}
+
+/// [`default_dir`] over given `models` folders (in order), after `$POINTST3R_MODEL`: for
+/// front ends with a place of their own (a Python package's data) to put first.
+pub fn default_dir_in(precision: Option<&str>, roots: &[PathBuf]) -> Result<PathBuf> {
     let suffix = match precision.unwrap_or("fp32") {
         "fp32" => {
             if let Some(p) = std::env::var_os("POINTST3R_MODEL").filter(|p| !p.is_empty()) {
@@ -128,32 +136,48 @@ pub fn default_dir(precision: Option<&str>) -> Result<PathBuf> {
             )))
         }
     };
-    let name = format!("models/pointst3r-small{suffix}");
-    let candidates = [
-        Path::new(env!("CARGO_MANIFEST_DIR")).join(&name),
-        PathBuf::from(&name),
-    ];
-    candidates
-        .iter()
-        .find(|p| p.join("model.json").is_file())
-        .cloned()
-        .ok_or_else(|| {
-            Error::io(
-                &candidates[0],
-                std::io::Error::new(
-                    std::io::ErrorKind::NotFound,
-                    format!(
-                        "no model given and the default bundle is missing (looked in {}; \
-                         set $POINTST3R_MODEL or pass a bundle folder)",
-                        candidates
-                            .iter()
-                            .map(|p| p.display().to_string())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                ),
-            )
-        })
+    find_bundle(&format!("pointst3r-small{suffix}"), roots)
+}
+
+/// The `models` folders [`default_dir`] searches, in order: `<exe dir>/models`,
+/// `<exe dir>/../share/pointst3r/models` (an installed prefix), `./models`, and the source
+/// tree's `models` (the path compiled in).
+pub fn default_roots() -> Vec<PathBuf> {
+    let mut roots = Vec::new();
+    if let Some(dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
+        roots.push(dir.join("models"));
+        if let Some(prefix) = dir.parent() {
+            roots.push(prefix.join("share/pointst3r/models"));
+        }
+    }
+    roots.push(PathBuf::from("models"));
+    roots.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("models"));
+    roots
+}
+
+/// The first `root/name` holding a `model.json`; the error lists every place looked.
+pub fn find_bundle(name: &str, roots: &[PathBuf]) -> Result<PathBuf> {
+    let candidates: Vec<PathBuf> = roots.iter().map(|r| r.join(name)).collect();
+    if let Some(p) = candidates.iter().find(|p| p.join("model.json").is_file()) {
+        return Ok(p.clone());
+    }
+    Err(Error::io(
+        candidates.first().map_or(Path::new(name), |p| p.as_path()),
+        std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            format!(
+                "no model given and the default bundle `{name}` is in none of the places looked                  ({}); set $POINTST3R_MODEL or pass a bundle folder",
+                candidates
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        ),
+    ))
 }
 
 /// The graphs every bundle has, and what the runtime needs of their interfaces.
@@ -485,6 +509,50 @@ pub fn sha256_file(path: &Path) -> Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn default_bundle_search_order_and_error() {
+        let t = tempfile::tempdir().unwrap();
+        let (a, b) = (t.path().join("a"), t.path().join("b"));
+        for (root, tag) in [(&a, "a"), (&b, "b")] {
+            std::fs::create_dir_all(root.join("pointst3r-small-int8")).unwrap();
+            std::fs::write(root.join("pointst3r-small-int8/model.json"), tag).unwrap();
+        }
+        // A folder without model.json does not count; the first root holding it wins.
+        std::fs::create_dir_all(a.join("pointst3r-small")).unwrap();
+        std::fs::create_dir_all(b.join("pointst3r-small")).unwrap();
+        std::fs::write(b.join("pointst3r-small/model.json"), "b").unwrap();
+        let roots = [a.clone(), b.clone()];
+        assert_eq!(
+            find_bundle("pointst3r-small-int8", &roots).unwrap(),
+            a.join("pointst3r-small-int8")
+        );
+        assert_eq!(
+            find_bundle("pointst3r-small", &roots).unwrap(),
+            b.join("pointst3r-small")
+        );
+        assert_eq!(
+            default_dir_in(Some("int8"), &roots[1..]).unwrap(),
+            b.join("pointst3r-small-int8")
+        );
+        let e = find_bundle("pointst3r-small-fp16", &roots)
+            .unwrap_err()
+            .to_string();
+        for root in &roots {
+            let place = root.join("pointst3r-small-fp16").display().to_string();
+            assert!(e.contains(&place), "{e} does not name {place}");
+        }
+        assert!(e.contains("POINTST3R_MODEL"), "{e}");
+        assert!(default_dir_in(Some("fp64"), &roots).is_err());
+        // The default places: beside the executable first, the source tree last.
+        let d = default_roots();
+        let exe = std::env::current_exe().unwrap();
+        assert_eq!(d[0], exe.parent().unwrap().join("models"));
+        assert_eq!(
+            d.last().unwrap(),
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("models")
+        );
+    }
 
     #[test]
     fn aspect_warning_by_hand() {

@@ -1,0 +1,125 @@
+//! The executable copied away from the source tree finds its default model beside itself
+//! (`<exe dir>/models/...`) or in its installation prefix (`<prefix>/share/pointst3r/models`),
+//! ahead of the source tree, from any working directory; and it tracks there as it does here.
+//! (The search order and its error are unit-tested in `src/runtime/bundle.rs`.)
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Copies the built executable to `dir/pointst3r`.
+fn install(dir: &Path) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let exe = dir.join("pointst3r");
+    std::fs::copy(env!("CARGO_BIN_EXE_pointst3r"), &exe).unwrap();
+    exe
+}
+
+#[cfg(unix)]
+fn link(target: &Path, at: &Path) {
+    std::fs::create_dir_all(at.parent().unwrap()).unwrap();
+    std::os::unix::fs::symlink(target, at).unwrap();
+}
+
+fn run(exe: &Path, cwd: &Path, args: &[&str]) -> (bool, String) {
+    let out = Command::new(exe)
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("POINTST3R_MODEL")
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+#[cfg(unix)]
+#[test]
+fn a_copied_executable_finds_the_model_beside_it() {
+    let t = tempfile::tempdir().unwrap();
+    let elsewhere = t.path().join("work");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    // Beside the executable: `models/pointst3r-small` here is the fp16 bundle, so the name
+    // `info` prints shows which one was found (the source tree's fp32 one comes later).
+    let bin = t.path().join("bin");
+    let exe = install(&bin);
+    link(
+        &root().join("models/pointst3r-small-fp16"),
+        &bin.join("models/pointst3r-small"),
+    );
+    let (ok, text) = run(&exe, &elsewhere, &["info"]);
+    assert!(ok, "{text}");
+    assert!(text.contains("pointst3r-small-fp16"), "{text}");
+    assert!(
+        text.contains(&bin.join("models").display().to_string()),
+        "{text}"
+    );
+    // In an installation prefix: <prefix>/bin/pointst3r, <prefix>/share/pointst3r/models.
+    let prefix = t.path().join("prefix");
+    let exe2 = install(&prefix.join("bin"));
+    link(
+        &root().join("models/pointst3r-small-int8"),
+        &prefix.join("share/pointst3r/models/pointst3r-small"),
+    );
+    let (ok, text) = run(&exe2, &elsewhere, &["info"]);
+    assert!(ok, "{text}");
+    assert!(text.contains("pointst3r-small-int8"), "{text}");
+}
+
+#[cfg(unix)]
+#[test]
+fn a_copied_executable_tracks_as_the_source_tree_one() {
+    let t = tempfile::tempdir().unwrap();
+    let bin = t.path().join("bin");
+    let exe = install(&bin);
+    link(
+        &root().join("models/pointst3r-small"),
+        &bin.join("models/pointst3r-small"),
+    );
+    let frames = root().join("assets/clip");
+    let (a, b) = (t.path().join("copied.csv"), t.path().join("here.csv"));
+    let elsewhere = t.path().to_path_buf();
+    let f = frames.display().to_string();
+    let (ok, text) = run(
+        &exe,
+        &elsewhere,
+        &[
+            "track",
+            "--frames",
+            &f,
+            "--grid",
+            "3",
+            "--threads",
+            "1",
+            "--out",
+            &a.display().to_string(),
+        ],
+    );
+    assert!(ok, "{text}");
+    let model = root().join("models/pointst3r-small").display().to_string();
+    let (ok, text) = run(
+        Path::new(env!("CARGO_BIN_EXE_pointst3r")),
+        &root(),
+        &[
+            "track",
+            "--frames",
+            &f,
+            "--grid",
+            "3",
+            "--threads",
+            "1",
+            "--model",
+            &model,
+            "--out",
+            &b.display().to_string(),
+        ],
+    );
+    assert!(ok, "{text}");
+    assert_eq!(
+        std::fs::read_to_string(&a).unwrap(),
+        std::fs::read_to_string(&b).unwrap()
+    );
+}
