@@ -10,11 +10,15 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// Copies the built executable to `dir/pointst3r`.
+/// Puts the built executable at `dir/pointst3r`: a hard link where the file system allows
+/// (the process sees the path it was started by; no 60 MB copy per test), else a copy.
 fn install(dir: &Path) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
     let exe = dir.join("pointst3r");
-    std::fs::copy(env!("CARGO_BIN_EXE_pointst3r"), &exe).unwrap();
+    let built = env!("CARGO_BIN_EXE_pointst3r");
+    if std::fs::hard_link(built, &exe).is_err() {
+        std::fs::copy(built, &exe).unwrap();
+    }
     exe
 }
 
