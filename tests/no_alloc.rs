@@ -7,7 +7,7 @@ use std::cell::Cell;
 use std::path::Path;
 use std::sync::Arc;
 
-use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{Bundle, Decode, Network, PointTracker, Query, TrackerOptions, ViterbiParams};
 
 struct Counting;
 
@@ -53,6 +53,16 @@ fn allocations<R>(f: impl FnOnce() -> R) -> (usize, R) {
 
 #[test]
 fn matching_a_target_frame_allocates_nothing() {
+    matching_allocates_nothing(Decode::Argmax);
+}
+
+/// The Viterbi decoder's per-frame part (whole cosine maps, peak search, candidates) too.
+#[test]
+fn viterbi_candidates_allocate_nothing() {
+    matching_allocates_nothing(Decode::Viterbi(ViterbiParams::default()));
+}
+
+fn matching_allocates_nothing(decode: Decode) {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/golden/tiny");
     let bundle = Bundle::open(&dir).unwrap();
     let net = Arc::new(Network::load(&bundle).unwrap());
@@ -84,6 +94,7 @@ fn matching_a_target_frame_allocates_nothing() {
     let opts = TrackerOptions {
         threads: 1,
         frames_hint: frames.len(),
+        decode,
         ..TrackerOptions::default()
     };
     let mut tracker = PointTracker::new(net.clone(), (w, h), &queries, opts).unwrap();
