@@ -42,25 +42,28 @@ pub(super) fn maps(isa: Isa, map: &DescMap, q: &[f32], nb: usize, out: &mut [f32
 
 /// The reference: one pixel at a time, exactly the top-k scalar kernel's operations.
 fn reference(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
+    (0..map.pixels()).fold(true, |finite, p| pixel(map, q, nb, p, out) & finite)
+}
+
+/// Pixel `p` of every query's map (the reference's operations); false if its norm is not
+/// finite.
+#[inline(always)]
+fn pixel(map: &DescMap, q: &[f32], nb: usize, p: usize, out: &mut [f32]) -> bool {
     let (c, hw, data) = (map.channels(), map.pixels(), map.data());
-    let mut finite = true;
-    for p in 0..hw {
-        let mut acc = [0.0f32; BLOCK];
-        let mut nrm = 0.0f32;
-        for ch in 0..c {
-            let t = data[ch * hw + p];
-            nrm = t.mul_add(t, nrm);
-            for (b, a) in acc[..nb].iter_mut().enumerate() {
-                *a = q[b * c + ch].mul_add(t, *a);
-            }
-        }
-        finite &= nrm <= f32::MAX;
-        let inv = if nrm > 0.0 { 1.0 / nrm.sqrt() } else { 0.0 };
-        for (b, a) in acc[..nb].iter().enumerate() {
-            out[b * hw + p] = a * inv;
+    let mut acc = [0.0f32; BLOCK];
+    let mut nrm = 0.0f32;
+    for ch in 0..c {
+        let t = data[ch * hw + p];
+        nrm = t.mul_add(t, nrm);
+        for (b, a) in acc[..nb].iter_mut().enumerate() {
+            *a = q[b * c + ch].mul_add(t, *a);
         }
     }
-    finite
+    let inv = if nrm > 0.0 { 1.0 / nrm.sqrt() } else { 0.0 };
+    for (b, a) in acc[..nb].iter().enumerate() {
+        out[b * hw + p] = a * inv;
+    }
+    nrm <= f32::MAX
 }
 
 /// Register-blocked body: `V` pixels at a time with all `NB` queries' accumulators (and the
@@ -103,20 +106,7 @@ fn blocked<const NB: usize, const V: usize>(map: &DescMap, q: &[f32], out: &mut 
         p += V;
     }
     for p in full..hw {
-        let mut acc = [0.0f32; NB];
-        let mut nrm = 0.0f32;
-        for ch in 0..c {
-            let t = data[ch * hw + p];
-            nrm = t.mul_add(t, nrm);
-            for (b, a) in acc.iter_mut().enumerate() {
-                *a = q[b * c + ch].mul_add(t, *a);
-            }
-        }
-        finite &= nrm <= f32::MAX;
-        let inv = if nrm > 0.0 { 1.0 / nrm.sqrt() } else { 0.0 };
-        for (b, a) in acc.iter().enumerate() {
-            out[b * hw + p] = a * inv;
-        }
+        finite &= pixel(map, q, NB, p, out);
     }
     finite
 }
