@@ -1,5 +1,7 @@
-//! f32 matrix products over slices: our own cache-blocked AVX-512 kernel and its scalar
-//! reference (the op that swaps it in for tract's is [`crate::runtime::ops::matmul`]).
+//! f32 matrix products over slices: our own cache-blocked AVX-512 and AVX2 + FMA kernels and
+//! their scalar reference (the op that swaps them in for tract's is
+//! [`crate::runtime::ops::matmul`]). Both vector kernels use the same packing and give the
+//! scalar kernel's bits; the AVX2 one computes each 14 x 32 tile in six register sub-tiles.
 //!
 //! At the full network's sizes (768 tokens, 1024-7168 channels) tract 0.23's f32 matmul
 //! (`avx512_mmm_f32_16x12`, whole-K panels) runs at ~50 GFLOP/s on one core of the
