@@ -117,10 +117,9 @@ fn bench_decode(cr: &mut Criterion) {
         map1.sample(x as f32, y as f32, m.query_mut(i)).unwrap();
     }
     m.normalise(n).unwrap();
-    // All 256 maps kept for the peak bench; the score bench writes one block's 8 maps at a
-    // time into the same buffer, as the tracker does.
+    // All 256 maps (50 MB) kept, for the peak bench to read (the tracker reuses one block's
+    // 8 maps instead, so this writes to more memory than it does).
     let mut maps = vec![0f32; n * w * h];
-    let mut block = vec![0f32; BLOCK * w * h];
     let mut g = cr.benchmark_group("decode");
     g.sample_size(10);
     g.bench_function("score_maps/256q", |b| {
