@@ -50,16 +50,19 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
             "not available (no AVX2 / AVX-512BW)"
         }
     );
-    let isa = pointst3r::runtime::kernels::sgemm::Isa::detect();
-    let forced = std::env::var_os("POINTST3R_TRACT_MATMUL").is_some_and(|v| v != "0");
     println!(
         "f32 matmul and attention kernels: {}",
-        match (isa, forced) {
-            (_, true) => "tract's (POINTST3R_TRACT_MATMUL is set)".to_string(),
-            (pointst3r::runtime::kernels::sgemm::Isa::Scalar, _) => {
-                "tract's (no AVX2 + FMA / AVX-512 here)".to_string()
-            }
-            (isa, _) => format!("ours ({}), attention fused", isa.name()),
+        match pointst3r::runtime::ops::matmul::our_f32_kernel() {
+            Ok(isa) => format!(
+                "ours ({}), attention {}",
+                isa.name(),
+                if std::env::var_os("POINTST3R_UNFUSED_ATTENTION").is_some_and(|v| v != "0") {
+                    "unfused (POINTST3R_UNFUSED_ATTENTION is set)"
+                } else {
+                    "fused"
+                }
+            ),
+            Err(why) => format!("tract's ({why})"),
         }
     );
     let dir = match &a.model {
@@ -200,21 +203,24 @@ fn roofline(net: &Network, runs: usize) -> Result<()> {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
+    // Median seconds of `runs` runs after two warm-up runs.
+    let mut timed = |graph: &str| -> Result<f64> {
+        let mut v = Vec::with_capacity(runs + 2);
+        for _ in 0..runs + 2 {
+            let t = Instant::now();
+            if graph == "encoder" {
+                std::hint::black_box(net.encode_in(&mut session, &f1)?);
+            } else {
+                std::hint::black_box(net.decode_in(&mut session, &t1, &t2)?);
+            }
+            v.push(t.elapsed().as_secs_f64());
+        }
+        Ok(median(v[2..].to_vec()))
+    };
     let mut times = std::collections::BTreeMap::new();
-    let mut enc = Vec::new();
-    for _ in 0..runs + 2 {
-        let t = Instant::now();
-        std::hint::black_box(net.encode_in(&mut session, &f1)?);
-        enc.push(t.elapsed().as_secs_f64());
+    for graph in ["encoder", "decoder"] {
+        times.insert(graph, timed(graph)?);
     }
-    times.insert("encoder", median(enc[2..].to_vec()));
-    let mut dec = Vec::new();
-    for _ in 0..runs + 2 {
-        let t = Instant::now();
-        std::hint::black_box(net.decode_in(&mut session, &t1, &t2)?);
-        dec.push(t.elapsed().as_secs_f64());
-    }
-    times.insert("decoder", median(dec[2..].to_vec()));
     for (graph, flops) in net.flops() {
         let Some(&s) = times.get(graph) else {
             continue;

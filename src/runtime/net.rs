@@ -148,7 +148,6 @@ fn tract_settings() {
     });
 }
 
-/// The matmul kernels (`OptMatMul ... with [kernel]`) and our fused ops in a plan.
 /// Floating-point and integer multiply-adds of one run of the plan, counted twice (a
 /// multiply and an add), from each node's own cost (tract's matmuls, ours, fused attention).
 fn plan_flops(plan: &Plan) -> f64 {
@@ -173,6 +172,7 @@ fn plan_flops(plan: &Plan) -> f64 {
     total
 }
 
+/// The matmul kernels (`OptMatMul ... with [kernel]`) and our fused ops in a plan.
 fn plan_kernels(plan: &Plan) -> std::collections::BTreeMap<String, usize> {
     let mut m = std::collections::BTreeMap::new();
     for node in &plan.model().nodes {

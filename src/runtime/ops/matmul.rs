@@ -388,16 +388,27 @@ fn fusable_bias(
     Ok(Some((Arc::new(bias), add.id)))
 }
 
+/// The ISA our f32 matmul (and so fused attention) runs with on this CPU, or why tract's
+/// kernels stay: no AVX2 + FMA / AVX-512 here, or `POINTST3R_TRACT_MATMUL` set.
+pub fn our_f32_kernel() -> Result<Isa, &'static str> {
+    if std::env::var_os("POINTST3R_TRACT_MATMUL").is_some_and(|v| v != "0") {
+        return Err("POINTST3R_TRACT_MATMUL is set");
+    }
+    match Isa::detect() {
+        Isa::Scalar => Err("no AVX2 + FMA / AVX-512 here"),
+        isa => Ok(isa),
+    }
+}
+
 /// Swaps every f32 EinSum [`plan`] accepts for a [`StridedMatMul`] (a constant second
 /// operand without batch axes packed now), on CPUs with AVX-512 or AVX2 + FMA; elsewhere
 /// tract's kernels stay. Run on the decluttered model, before codegen. Patches go in batches so the replaced
 /// weights are freed as the packed ones are made (peak memory: the weights plus one batch).
 /// Returns how many were swapped.
 pub fn swap_matmuls(model: &mut TypedModel) -> TractResult<usize> {
-    let isa = Isa::detect();
-    if isa == Isa::Scalar || std::env::var_os("POINTST3R_TRACT_MATMUL").is_some_and(|v| v != "0") {
+    let Ok(isa) = our_f32_kernel() else {
         return Ok(0);
-    }
+    };
     const BATCH_BYTES: usize = 256 << 20;
     let mut swapped = 0;
     let mut skip = std::collections::HashSet::new();
