@@ -228,15 +228,25 @@ def evaluate(
     threads: Optional[int] = None,
     query_mode: str = "first",
     format: str = "auto",
+    three_d: bool = False,
+    scaling: str = "median",
+    lift: Optional[str] = None,
 ) -> dict:
     """`pointst3r eval --shard K/N` with the model tracker: evaluates videos K, K+N, ... of
     `dataset` and returns the report (as `eval --json` writes it). `write_predictions` saves
-    the shard's predictions for `score`."""
+    the shard's predictions for `score`.
+
+    With `three_d=True` (`eval --3d`) the report also holds the 3D scores under tapnet's
+    TAP-Vid-3D protocol and the paper's (entries `"3d"`: per video and `report["3d"]["mean"]`,
+    each with `"tapnet"` and `"pointst3r"` metrics): the model's own 3D positions, or its 2D
+    tracks lifted with `lift="gt-depth"` (the ground truth's depth, an upper bound) or
+    `lift="pointmap"`. `scaling` is tapnet's (median, mean, none, per-trajectory, ...)."""
     return json.loads(
         _native.evaluate(
             os.fspath(dataset), tuple(shard),
             None if write_predictions is None else os.fspath(write_predictions),
             None if model is None else os.fspath(model), precision, threads, query_mode, format,
+            three_d, scaling, lift,
         )
     )
 
@@ -246,13 +256,23 @@ def score(
     predictions: Sequence[PathLike],
     query_mode: str = "first",
     format: str = "auto",
+    three_d: bool = False,
+    scaling: str = "median",
+    lift: Optional[str] = None,
+    model: Optional[PathLike] = None,
 ) -> dict:
     """Scores prediction files (e.g. one per shard) that together hold every video of
-    `dataset` exactly once; missing, duplicated or unknown videos raise ValueError."""
+    `dataset` exactly once; missing, duplicated or unknown videos raise ValueError.
+
+    With `three_d=True`, the 3D scores too: the files' `<video>/tracks_3d`, or their 2D tracks
+    lifted (`lift="gt-depth"`, or `lift="pointmap"` with `model`'s pointmap)."""
     if isinstance(predictions, (str, os.PathLike)):
         predictions = [predictions]
     return json.loads(
-        _native.score(os.fspath(dataset), [os.fspath(p) for p in predictions], query_mode, format)
+        _native.score(
+            os.fspath(dataset), [os.fspath(p) for p in predictions], query_mode, format,
+            three_d, scaling, lift, None if model is None else os.fspath(model),
+        )
     )
 
 

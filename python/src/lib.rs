@@ -14,12 +14,15 @@ use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyRuntimeError, PyValueEr
 use pyo3::prelude::*;
 
 use pointst3r::data::{self, Format};
-use pointst3r::eval::{self, PredictionWriter, Shard};
+use pointst3r::eval::{self, three_d, PredictionWriter, Shard};
 use pointst3r::io::frames::FrameSource;
+use pointst3r::metrics::tapvid3d::Scaling;
 use pointst3r::metrics::{self, QueryMode};
 use pointst3r::runtime::{bundle, FrameView};
 use pointst3r::Error;
-use pointst3r::{Bundle, ModelTracker, PointTracker, Query, TrackPoint, TrackerOptions};
+use pointst3r::{
+    Bundle, LoadOptions, ModelTracker, Network, PointTracker, Query, TrackPoint, TrackerOptions,
+};
 
 /// The library's error as the Python exception a Python user expects.
 fn py_err(e: Error) -> PyErr {
@@ -376,10 +379,51 @@ fn open_dataset(path: &std::path::Path, format: &str) -> PyResult<Box<dyn data::
     data::open(path, f).map_err(py_err)
 }
 
-/// `pointst3r eval` on one shard with the model tracker: the report as a JSON string.
+/// `eval --3d`'s options from the Python arguments (`lift`: None, "gt-depth" or "pointmap";
+/// the pointmap lift loads `dir`'s pointmap graph).
+fn options_3d(
+    scaling: &str,
+    lift: Option<&str>,
+    dir: Option<&std::path::Path>,
+) -> PyResult<three_d::Options3d> {
+    let scaling = Scaling::from_str(scaling, true).map_err(|_| {
+        PyValueError::new_err(format!(
+            "scaling `{scaling}`: give median, mean, none, per-trajectory, median-on-queries or \
+             reproduce-2d"
+        ))
+    })?;
+    let lifting = match lift {
+        None => three_d::Lifting::Tracker,
+        Some("gt-depth") => three_d::Lifting::GroundTruthDepth,
+        Some("pointmap") => {
+            let dir = match dir {
+                Some(d) => d.to_path_buf(),
+                None => bundle::default_dir(None).map_err(py_err)?,
+            };
+            let net = Network::load_with(
+                &Bundle::open(&dir).map_err(py_err)?,
+                LoadOptions {
+                    pointmap: true,
+                    ..Default::default()
+                },
+            )
+            .map_err(py_err)?;
+            three_d::Lifting::Pointmap(std::sync::Arc::new(net))
+        }
+        Some(other) => {
+            return Err(PyValueError::new_err(format!(
+                "lift `{other}`: give None (the tracker's own 3D), \"gt-depth\" or \"pointmap\""
+            )))
+        }
+    };
+    Ok(three_d::Options3d { scaling, lifting })
+}
+
+/// `pointst3r eval` on one shard with the model tracker: the report as a JSON string. With
+/// `three_d`, the 3D scores too (`eval --3d`; the report's `3d` entries).
 #[pyfunction]
 #[pyo3(signature = (dataset, shard=(0, 1), write_predictions=None, model=None, precision=None,
-    threads=None, query_mode="first", format="auto"))]
+    threads=None, query_mode="first", format="auto", three_d=false, scaling="median", lift=None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     py: Python<'_>,
@@ -391,6 +435,9 @@ fn evaluate(
     threads: Option<usize>,
     query_mode: &str,
     format: &str,
+    three_d: bool,
+    scaling: &str,
+    lift: Option<String>,
 ) -> PyResult<String> {
     let shard = Shard::new(shard.0, shard.1).map_err(py_err)?;
     let mode = parse_mode(query_mode)?;
@@ -411,17 +458,27 @@ fn evaluate(
     if let Some(n) = threads.filter(|&n| n > 0) {
         opts.threads = n;
     }
+    let opts_3d = if three_d {
+        opts.three_d = lift.is_none();
+        Some(options_3d(scaling, lift.as_deref(), Some(&dir))?)
+    } else {
+        if lift.is_some() {
+            return Err(PyValueError::new_err("lift needs three_d=True"));
+        }
+        None
+    };
     py.detach(|| -> pointst3r::Result<String> {
         let mut tracker = ModelTracker::load(&Bundle::open(&dir)?, opts)?;
         let mut writer = write_predictions
             .as_deref()
             .map(PredictionWriter::create)
             .transpose()?;
-        let report = eval::evaluate_shard(
+        let report = eval::evaluate_with(
             ds.as_ref(),
             &mut tracker,
             mode,
             shard,
+            opts_3d.as_ref(),
             writer.as_mut(),
             &mut |_| {},
         )?;
@@ -435,20 +492,43 @@ fn evaluate(
 
 /// `pointst3r eval --predictions A B ...`: scores prediction files that together hold every
 /// video once; the report as a JSON string.
+/// With `three_d`, the 3D scores too: the files' own `tracks_3d`, or lifted (`lift`
+/// "gt-depth" or "pointmap", the latter with `model`'s pointmap, the committed model by default).
 #[pyfunction]
-#[pyo3(signature = (dataset, predictions, query_mode="first", format="auto"))]
+#[pyo3(signature = (dataset, predictions, query_mode="first", format="auto", three_d=false,
+    scaling="median", lift=None, model=None))]
+#[allow(clippy::too_many_arguments)]
 fn score(
     py: Python<'_>,
     dataset: PathBuf,
     predictions: Vec<PathBuf>,
     query_mode: &str,
     format: &str,
+    three_d: bool,
+    scaling: &str,
+    lift: Option<String>,
+    model: Option<PathBuf>,
 ) -> PyResult<String> {
     let mode = parse_mode(query_mode)?;
     let ds = open_dataset(&dataset, format)?;
+    let opts_3d = if three_d {
+        Some(options_3d(scaling, lift.as_deref(), model.as_deref())?)
+    } else {
+        if lift.is_some() {
+            return Err(PyValueError::new_err("lift needs three_d=True"));
+        }
+        None
+    };
     py.detach(|| {
-        eval::score_predictions(ds.as_ref(), &predictions, mode, Shard::ALL, &mut |_| {})
-            .map(|r| r.to_json())
+        eval::score_predictions_with(
+            ds.as_ref(),
+            &predictions,
+            mode,
+            Shard::ALL,
+            opts_3d.as_ref(),
+            &mut |_| {},
+        )
+        .map(|r| r.to_json())
     })
     .map_err(py_err)
 }

@@ -1,5 +1,6 @@
 """Evaluation from Python: a tapnet-style loop, shards merged, and a Dask fan-out."""
 
+import json
 import pickle
 
 import numpy as np
@@ -99,3 +100,32 @@ def pointst3r_examples():
     from conftest import ROOT
 
     return ROOT / "python" / "examples"
+
+
+TAPVID3D = DAVIS.parents[1] / "tapvid3d"
+
+
+def test_three_d_scores_equal_the_cli(tmp_path):
+    """`eval --3d` from Python: the 3D means equal the command line's, for the model's own 3D
+    positions and for lifted predictions read back with `score(three_d=True)`."""
+    js = tmp_path / "cli.json"
+    run_cli("eval", "--dataset", TAPVID3D, "--3d", "--threads", "2", "--json", js)
+    cli = json.loads(js.read_text())
+    report = pointst3r.evaluate(TAPVID3D, threads=2, three_d=True)
+    assert report["queries"] == "dataset"
+    for proto in ("tapnet", "pointst3r"):
+        for k, v in cli["3d"]["mean"][proto].items():
+            assert report["3d"]["mean"][proto][k] == pytest.approx(v, abs=1e-9, nan_ok=True), k
+    # Static tracks lifted with the ground truth's depth, written and scored again.
+    pred = tmp_path / "static.npz"
+    js2 = tmp_path / "static.json"
+    run_cli("eval", "--dataset", TAPVID3D, "--tracker", "static", "--3d", "--lift", "gt-depth",
+            "--write-predictions", pred, "--json", js2)
+    lifted = json.loads(js2.read_text())
+    assert lifted["3d"]["lifting"] == "gt-depth"
+    again = pointst3r.score(TAPVID3D, [pred], three_d=True)
+    assert again["3d"]["mean"] == lifted["3d"]["mean"]
+    with np.load(pred) as z:
+        assert z["clip_a/tracks_3d"].shape == z["clip_a/tracks"].shape[:2] + (3,)
+    with pytest.raises(ValueError, match="lift"):
+        pointst3r.score(TAPVID3D, [pred], lift="gt-depth")

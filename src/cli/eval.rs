@@ -20,6 +20,15 @@ pub enum Protocol {
     Pointst3r,
 }
 
+/// `eval --lift`: where a 2D tracker's 3D positions come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Lift {
+    /// The ground truth's depth of the true point, its intrinsics and cameras (an upper bound).
+    GtDepth,
+    /// Our network's pointmap of each (query frame, frame) pair at the tracked point.
+    Pointmap,
+}
+
 #[derive(Args)]
 pub struct EvalArgs {
     #[command(flatten)]
@@ -33,11 +42,12 @@ pub struct EvalArgs {
     #[arg(long, value_enum, default_value = "tapnet")]
     protocol: Protocol,
     /// A built-in tracker: `static` predicts the query position, visible, in every frame.
-    #[arg(long, value_parser = ["static"], conflicts_with_all = ["predictions", "model"])]
+    #[arg(long, value_parser = ["static"], conflicts_with = "predictions")]
     tracker: Option<String>,
     /// Track with a model bundle (a folder with model.json) on the Rust runtime; with no
-    /// tracker option at all, the committed models/pointst3r-small.
-    #[arg(long, conflicts_with = "predictions")]
+    /// tracker option at all, the committed models/pointst3r-small. With --tracker or
+    /// --predictions, the model whose pointmap --lift pointmap uses.
+    #[arg(long)]
     model: Option<PathBuf>,
     /// Which committed variant of the default model to track with (without --model).
     #[arg(long, value_parser = ["fp32", "fp16", "int8"], conflicts_with_all = ["model", "predictions", "tracker"])]
@@ -59,6 +69,21 @@ pub struct EvalArgs {
     /// scores the whole dataset.
     #[arg(long)]
     shard: Option<pointst3r::eval::Shard>,
+    /// Also score 3D tracks against the dataset's 3D ground truth (TAP-Vid-3D clips, the synth
+    /// preset), in each query frame's camera, under tapnet's TAP-Vid-3D protocol (3D-AJ, APD,
+    /// OA) and the paper's (median scaling, APD at 0.1 / 0.3 / 0.5 / 1.0 m). A model tracks
+    /// with its pointmap graph; other trackers need --lift.
+    #[arg(long = "3d")]
+    three_d: bool,
+    /// tapnet's scaling of predicted 3D tracks (with --3d; the paper's protocol always uses the
+    /// median).
+    #[arg(long, value_enum, default_value = "median", requires = "three_d")]
+    scaling: pointst3r::metrics::tapvid3d::Scaling,
+    /// Lift 2D tracks to 3D (with --3d): `gt-depth` with the ground truth's depth, intrinsics
+    /// and cameras (an upper-bound reference), `pointmap` with the model's pointmap (the
+    /// committed model unless --model).
+    #[arg(long, value_enum, requires = "three_d")]
+    lift: Option<Lift>,
     /// Write the metrics as JSON to this file.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -83,12 +108,32 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
              `eval --predictions` can merge the shards' files"
         );
     }
+    if a.model.is_some()
+        && (a.tracker.is_some() || !a.predictions.is_empty())
+        && a.lift != Some(Lift::Pointmap)
+    {
+        bail!(
+            "--model tracks, --tracker / --predictions give the tracks: give one of them (with \
+             --3d --lift pointmap, --model names the model whose pointmap lifts them)"
+        );
+    }
     let ds = data::open(ds_path, a.dataset.format)
         .with_context(|| format!("opening dataset {}", ds_path.display()))?;
     let mp = indicatif::MultiProgress::new();
-    if a.protocol == Protocol::Pointst3r {
+    if a.protocol == Protocol::Pointst3r && !a.three_d {
         return eval_pointst3r(&a, ds.as_ref(), &mp);
     }
+    if a.protocol == Protocol::Pointst3r {
+        eprintln!(
+            "note: --3d prints the paper's 3D protocol beside tapnet's in one run; its 2D table \
+             is tapnet's (the paper's 2D protocol runs without --3d)"
+        );
+    }
+    let three_d = if a.three_d {
+        Some(options_3d(&a)?)
+    } else {
+        None
+    };
     let shard = a.shard.unwrap_or(eval::Shard::ALL);
     let mut tracker: Box<dyn Tracker> = match (&a.tracker, a.predictions.is_empty()) {
         (None, true) => Box::new(eval_model_tracker(&a, &mp)?),
@@ -106,11 +151,12 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
         .map(PredictionWriter::create)
         .transpose()?;
     let pb = mp.add(bar(shard.videos(ds.len()).len() as u64, "eval"));
-    let report = eval::evaluate_shard(
+    let report = eval::evaluate_with(
         ds.as_ref(),
         tracker.as_mut(),
         a.query_mode,
         shard,
+        three_d.as_ref(),
         writer.as_mut(),
         &mut |name| {
             pb.set_message(name.to_string());
@@ -141,6 +187,8 @@ fn eval_model_tracker(a: &EvalArgs, mp: &indicatif::MultiProgress) -> Result<Mod
     let mut opts = TrackerOptions {
         refine: a.refine,
         decode: a.decode.decode()?,
+        // The model's own 3D positions, unless they are lifted from its 2D tracks.
+        three_d: a.three_d && a.lift.is_none(),
         ..TrackerOptions::default()
     };
     if let Some(n) = a.threads {
@@ -157,6 +205,46 @@ fn eval_model_tracker(a: &EvalArgs, mp: &indicatif::MultiProgress) -> Result<Mod
     t.on_pair(move || p.inc(1));
     eprintln!("tracking with {}", dir.display());
     Ok(t)
+}
+
+/// What `eval --3d` scores with: the scaling and where 3D positions come from (for
+/// `--lift pointmap`, the network loaded with its pointmap graph).
+fn options_3d(a: &EvalArgs) -> Result<eval::three_d::Options3d> {
+    use eval::three_d::{Lifting, Options3d};
+    let lifting = match a.lift {
+        None => {
+            if a.tracker.is_some() {
+                bail!(
+                    "--tracker static has no 3D output: add --lift gt-depth (the ground truth's \
+                     depth, an upper bound) or --lift pointmap (the model's pointmap)"
+                );
+            }
+            Lifting::Tracker
+        }
+        Some(Lift::GtDepth) => Lifting::GroundTruthDepth,
+        Some(Lift::Pointmap) => {
+            let dir = match &a.model {
+                Some(d) => d.clone(),
+                None => default_model(a.precision.as_deref())?,
+            };
+            let bundle = Bundle::open(&dir)
+                .with_context(|| format!("opening model bundle {}", dir.display()))?;
+            let net = pointst3r::Network::load_with(
+                &bundle,
+                pointst3r::LoadOptions {
+                    pointmap: true,
+                    ..Default::default()
+                },
+            )
+            .with_context(|| format!("loading the pointmap graph of {}", dir.display()))?;
+            eprintln!("lifting 2D tracks with the pointmap of {}", dir.display());
+            Lifting::Pointmap(std::sync::Arc::new(net))
+        }
+    };
+    Ok(Options3d {
+        scaling: a.scaling,
+        lifting,
+    })
 }
 
 /// `eval --protocol pointst3r`: the paper's scripts (pointst3r::eval::pointst3r).

@@ -17,6 +17,8 @@
 //! * `<name>/tracks` float32 `[n, T, 2]`: predicted (x, y), normalised, raster convention
 //!   ((0, 0) is the top-left corner of the top-left pixel).
 //! * `<name>/occluded` bool `[n, T]`: predicted occlusion.
+//! * `<name>/tracks_3d` float32 `[n, T, 3]`, optional (written by `eval --3d`): 3D positions in
+//!   each query's query-frame camera ([`three_d`]); NaN where a point has no 3D estimate.
 //!
 //! # Sharding
 //! [`Shard`] `K/N` is videos K, K+N, K+2N, ... of the dataset's order: `N` independent jobs (a
@@ -26,6 +28,7 @@
 
 mod model;
 pub mod pointst3r;
+pub mod three_d;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -45,6 +48,9 @@ pub struct Prediction {
     pub tracks: Array3<f32>,
     /// `[n, T]`, true = predicted occluded.
     pub occluded: Array2<bool>,
+    /// `[n, T, 3]` 3D positions in each query's query-frame camera (metres up to scale), for
+    /// trackers with 3D output.
+    pub xyz: Option<Array3<f32>>,
 }
 
 /// Anything that predicts tracks for queries on a video.
@@ -76,6 +82,7 @@ impl Tracker for StaticTracker {
         Ok(Prediction {
             tracks,
             occluded: Array2::from_elem((n, t), false),
+            xyz: None,
         })
     }
 }
@@ -192,7 +199,40 @@ impl Tracker for PredictionsFile {
                 tracks[[i, j, 1]] = (f64::from(y) * f64::from(h)) as f32;
             }
         }
-        Ok(Prediction { tracks, occluded })
+        let xyz = if self.reader.contains(&key("tracks_3d")) {
+            let p = self.reader.read_f32(&key("tracks_3d"), 3)?;
+            if p.shape() != [n, t, 3] {
+                return Err(Error::field(
+                    &path,
+                    key("tracks_3d"),
+                    format!("shape {:?}, expected [{n}, {t}, 3]", p.shape()),
+                ));
+            }
+            let p = p
+                .into_dimensionality::<ndarray::Ix3>()
+                .expect("shape checked");
+            for i in 0..n {
+                for j in 0..t {
+                    let v = [p[[i, j, 0]], p[[i, j, 1]], p[[i, j, 2]]];
+                    // NaN is "no 3D estimate" (a lifted point without depth): a miss.
+                    if v.iter().any(|x| x.is_infinite()) {
+                        return Err(Error::field(
+                            &path,
+                            key("tracks_3d"),
+                            format!("query {i} frame {j} has an infinite 3D position {v:?}"),
+                        ));
+                    }
+                }
+            }
+            Some(p)
+        } else {
+            None
+        };
+        Ok(Prediction {
+            tracks,
+            occluded,
+            xyz,
+        })
     }
 }
 
@@ -463,7 +503,15 @@ impl PredictionWriter {
                 .as_standard_layout()
                 .as_slice()
                 .expect("standard layout"),
-        )
+        )?;
+        if let Some(p) = &pred.xyz {
+            self.writer.add(
+                &format!("{name}/tracks_3d"),
+                p.shape(),
+                p.as_standard_layout().as_slice().expect("standard layout"),
+            )?;
+        }
+        Ok(())
     }
 
     /// Completes the file.
@@ -483,6 +531,9 @@ pub struct VideoReport {
     pub dynamic: Option<Metrics>,
     #[serde(rename = "static", skip_serializing_if = "Option::is_none")]
     pub static_: Option<Metrics>,
+    /// The 3D scores (`eval --3d`).
+    #[serde(rename = "3d", skip_serializing_if = "Option::is_none")]
+    pub three_d: Option<three_d::Video3d>,
 }
 
 /// A whole evaluation.
@@ -491,6 +542,10 @@ pub struct Report {
     pub dataset: PathBuf,
     pub tracker: String,
     pub query_mode: QueryMode,
+    /// `dataset` where the queries are the dataset's own (TAP-Vid-3D's `queries_xyt` under
+    /// `--3d`; the query mode then does not apply), absent where they were sampled.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub queries: Option<&'static str>,
     /// The shard evaluated (absent: the whole dataset).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub shard: Option<Shard>,
@@ -503,6 +558,9 @@ pub struct Report {
     /// Mean over videos with static queries, of the metrics over those queries.
     #[serde(rename = "static", skip_serializing_if = "Option::is_none")]
     pub static_: Option<Metrics>,
+    /// The 3D part (`eval --3d`): means under both protocols.
+    #[serde(rename = "3d", skip_serializing_if = "Option::is_none")]
+    pub three_d: Option<three_d::Report3d>,
 }
 
 /// Scores `pred` for `queries` of `video`, at 256x256 (optionally only the queries in `rows`).
@@ -569,6 +627,21 @@ pub fn evaluate_shard(
     tracker: &mut dyn Tracker,
     mode: QueryMode,
     shard: Shard,
+    predictions: Option<&mut PredictionWriter>,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Report> {
+    evaluate_with(dataset, tracker, mode, shard, None, predictions, progress)
+}
+
+/// [`evaluate_shard`], and with `three_d` the 3D scores too ([`three_d`]: the dataset's 3D
+/// ground truth, in the query cameras, under tapnet's protocol and the paper's). A dataset
+/// without 3D ground truth is refused by name before anything is tracked.
+pub fn evaluate_with(
+    dataset: &dyn Dataset,
+    tracker: &mut dyn Tracker,
+    mode: QueryMode,
+    shard: Shard,
+    three_d: Option<&three_d::Options3d>,
     mut predictions: Option<&mut PredictionWriter>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<Report> {
@@ -585,10 +658,24 @@ pub fn evaluate_shard(
         )));
     }
     let mut videos = Vec::with_capacity(indices.len());
+    let mut dataset_queries = false;
     for i in indices {
         let video = dataset.video(i)?;
-        let queries = metrics::sample_queries(video.occluded.view(), video.tracks.view(), mode)?;
-        let pred = tracker.predict(&video, &queries)?;
+        let (queries, own) = match three_d {
+            Some(_) => {
+                three_d::check_truth(&video)
+                    .map_err(|e| Error::Invalid(format!("{}: {e}", dataset.path().display())))?;
+                three_d::queries(&video, mode)?
+            }
+            None => (
+                metrics::sample_queries(video.occluded.view(), video.tracks.view(), mode)?,
+                false,
+            ),
+        };
+        dataset_queries |= own;
+        // With the dataset's queries every frame but the query frame is scored in 2D.
+        let mode2d = if own { QueryMode::Strided } else { mode };
+        let mut pred = tracker.predict(&video, &queries)?;
         let n = queries.len();
         if pred.tracks.shape() != [n, video.num_frames(), 2]
             || pred.occluded.shape() != [n, video.num_frames()]
@@ -602,19 +689,41 @@ pub fn evaluate_shard(
                 video.name
             )));
         }
+        let scores_3d = match three_d {
+            Some(o) => {
+                let xyz = three_d::positions(
+                    &o.lifting,
+                    &tracker.name(),
+                    &video,
+                    &queries,
+                    &pred,
+                    &mut || {},
+                )?;
+                let v = three_d::score_video(
+                    &video,
+                    &queries,
+                    xyz.view(),
+                    pred.occluded.view(),
+                    o.scaling,
+                )?;
+                pred.xyz = Some(xyz);
+                Some(v)
+            }
+            None => None,
+        };
         if let Some(w) = predictions.as_deref_mut() {
             w.add(&video, &queries, &pred)?;
         }
-        let all = score(&video, &queries, &pred, mode, None)?;
+        let all = score(&video, &queries, &pred, mode2d, None)?;
         let (mut dynamic, mut static_) = (None, None);
         if let Some(labels) = &video.dynamic {
             let (dyn_rows, static_rows): (Vec<usize>, Vec<usize>) =
                 (0..n).partition(|&r| labels[queries.track[r]]);
             if !dyn_rows.is_empty() {
-                dynamic = Some(score(&video, &queries, &pred, mode, Some(&dyn_rows))?);
+                dynamic = Some(score(&video, &queries, &pred, mode2d, Some(&dyn_rows))?);
             }
             if !static_rows.is_empty() {
-                static_ = Some(score(&video, &queries, &pred, mode, Some(&static_rows))?);
+                static_ = Some(score(&video, &queries, &pred, mode2d, Some(&static_rows))?);
             }
         }
         progress(&video.name);
@@ -624,6 +733,7 @@ pub fn evaluate_shard(
             metrics: all,
             dynamic,
             static_,
+            three_d: scores_3d,
         });
     }
     let mean = metrics::mean(&videos.iter().map(|v| v.metrics.clone()).collect::<Vec<_>>());
@@ -633,15 +743,21 @@ pub fn evaluate_shard(
     };
     let dynamic = split(|r| r.dynamic.as_ref());
     let static_ = split(|r| r.static_.as_ref());
+    let three_d = three_d.map(|o| {
+        let v: Vec<&three_d::Video3d> = videos.iter().filter_map(|v| v.three_d.as_ref()).collect();
+        three_d::Report3d::from_videos(o, &v)
+    });
     Ok(Report {
         dataset: dataset.path().to_path_buf(),
         tracker: tracker.name(),
         query_mode: mode,
+        queries: dataset_queries.then_some("dataset"),
         shard: (shard != Shard::ALL).then_some(shard),
         videos,
         mean,
         dynamic,
         static_,
+        three_d,
     })
 }
 
@@ -654,8 +770,21 @@ pub fn score_predictions(
     shard: Shard,
     progress: &mut dyn FnMut(&str),
 ) -> Result<Report> {
+    score_predictions_with(dataset, paths, mode, shard, None, progress)
+}
+
+/// [`score_predictions`], with the 3D scores too when `three_d` is given (the files' own
+/// `<video>/tracks_3d` with [`three_d::Lifting::Tracker`]).
+pub fn score_predictions_with(
+    dataset: &dyn Dataset,
+    paths: &[PathBuf],
+    mode: QueryMode,
+    shard: Shard,
+    three_d: Option<&three_d::Options3d>,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Report> {
     let mut merged = MergedPredictions::open_covering(paths, dataset, shard)?;
-    evaluate_shard(dataset, &mut merged, mode, shard, None, progress)
+    evaluate_with(dataset, &mut merged, mode, shard, three_d, None, progress)
 }
 
 /// The headline metrics, in the order tables print them.
@@ -704,6 +833,72 @@ impl Report {
         }
         if let Some(m) = &self.static_ {
             row(&mut s, "static", None, m);
+        }
+        if let Some(r) = &self.three_d {
+            s.push_str(&self.table_3d(r, width));
+        }
+        s
+    }
+
+    /// The 3D table: tapnet's 3D-AJ, APD and OA, and the paper's APD (fixed thresholds).
+    fn table_3d(&self, r: &three_d::Report3d, width: usize) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let scaling = serde_json::to_value(r.scaling)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default();
+        let lifting = match r.lifting {
+            "gt-depth" => {
+                "lifted with the ground truth's depth, intrinsics and cameras (an upper bound)"
+            }
+            "pointmap" => "lifted with our network's pointmap",
+            _ => "the tracker's own 3D positions",
+        };
+        let _ = writeln!(
+            s,
+            "\n3D ({lifting}; scored in each query frame's camera, x100)\n\
+             tapnet: {scaling} scaling, depth-adaptive thresholds; pointst3r: median scaling, \
+             APD at 0.1 / 0.3 / 0.5 / 1.0 m"
+        );
+        let _ = writeln!(
+            s,
+            "{:<width$} {:>9} {:>9} {:>9} {:>11}",
+            "video", "3D-AJ", "APD", "OA", "pointst3r"
+        );
+        let row = |s: &mut String, name: &str, m: &three_d::Scores3d| {
+            let g = |m: &Metrics, k: &str| m.get(k).unwrap_or(f64::NAN) * 100.0;
+            let _ = writeln!(
+                s,
+                "{name:<width$} {:>9.2} {:>9.2} {:>9.2} {:>11.2}",
+                g(&m.tapnet, "average_jaccard"),
+                g(&m.tapnet, "average_pts_within_thresh"),
+                g(&m.tapnet, "occlusion_accuracy"),
+                g(&m.pointst3r, "average_pts_within_thresh"),
+            );
+        };
+        let mut assumed = Vec::new();
+        for v in &self.videos {
+            if let Some(d) = &v.three_d {
+                row(&mut s, &v.name, &d.all);
+                if d.camera == three_d::Camera::AssumedStatic {
+                    assumed.push(v.name.as_str());
+                }
+            }
+        }
+        row(&mut s, "mean", &r.mean);
+        if let Some(m) = &r.dynamic {
+            row(&mut s, "dynamic", m);
+        }
+        if let Some(m) = &r.static_ {
+            row(&mut s, "static", m);
+        }
+        if !assumed.is_empty() {
+            let _ = writeln!(
+                s,
+                "camera taken as static (camera-frame 3D without extrinsics_w2c): {}",
+                name_list(&assumed)
+            );
         }
         s
     }

@@ -14,15 +14,25 @@ impl Tracks {
     pub fn to_prediction(&self) -> Prediction {
         let mut tracks = Array3::<f32>::zeros((self.num_queries(), self.num_frames(), 2));
         let mut occluded = Array2::from_elem((self.num_queries(), self.num_frames()), false);
+        let mut xyz = Array3::<f32>::zeros((self.num_queries(), self.num_frames(), 3));
+        let mut any_3d = false;
         for t in 0..self.num_frames() {
             for i in 0..self.num_queries() {
                 let p = self.get(i, t);
                 tracks[[i, t, 0]] = p.x;
                 tracks[[i, t, 1]] = p.y;
                 occluded[[i, t]] = !p.visible;
+                any_3d |= p.xyz.iter().all(|v| v.is_finite());
+                for c in 0..3 {
+                    xyz[[i, t, c]] = p.xyz[c];
+                }
             }
         }
-        Prediction { tracks, occluded }
+        Prediction {
+            tracks,
+            occluded,
+            xyz: any_3d.then_some(xyz),
+        }
     }
 }
 

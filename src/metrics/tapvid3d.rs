@@ -163,11 +163,48 @@ pub fn tapvid3d_metrics(
     query_points: Option<ArrayView2<f32>>,
     thresholds: &Thresholds3d,
 ) -> Result<Metrics> {
+    tapvid3d_metrics_with_depth(
+        gt_occluded,
+        gt_tracks,
+        pred_occluded,
+        pred_tracks,
+        intrinsics,
+        scaling,
+        query_points,
+        thresholds,
+        None,
+    )
+}
+
+/// [`tapvid3d_metrics`] where the depth-adaptive thresholds take their depth from
+/// `threshold_depth` (`[n, T]`) instead of the ground truth's Z.
+///
+/// For tracks scored in another camera than the one each frame was seen from (the evaluation
+/// scores our tracks in the query frame's camera, `crate::eval::three_d`): the threshold
+/// `d * Z / sqrt(fx fy)` is the size of `d` pixels at the point's depth *in the frame where it
+/// is seen*, which is the ground truth's Z only when every frame has the query frame's
+/// camera. With `None`, or where every entry equals the ground truth's Z, this is
+/// [`tapvid3d_metrics`] exactly.
+#[allow(clippy::too_many_arguments)]
+pub fn tapvid3d_metrics_with_depth(
+    gt_occluded: ArrayView2<bool>,
+    gt_tracks: ArrayView3<f32>,
+    pred_occluded: ArrayView2<bool>,
+    pred_tracks: ArrayView3<f32>,
+    intrinsics: [f64; 4],
+    scaling: Scaling,
+    query_points: Option<ArrayView2<f32>>,
+    thresholds: &Thresholds3d,
+    threshold_depth: Option<ArrayView2<f32>>,
+) -> Result<Metrics> {
     const WHAT: &str = "tapvid3d_metrics";
     let (n, num_frames) = gt_occluded.dim();
     check3(WHAT, "gt_tracks", &gt_tracks, n, num_frames, 3)?;
     check2(WHAT, "pred_occluded", &pred_occluded, n, num_frames)?;
     check3(WHAT, "pred_tracks", &pred_tracks, n, num_frames, 3)?;
+    if let Some(d) = &threshold_depth {
+        check2(WHAT, "threshold_depth", d, n, num_frames)?;
+    }
     let gt = |i: usize, t: usize| {
         [
             gt_tracks[[i, t, 0]],
@@ -320,7 +357,8 @@ pub fn tapvid3d_metrics(
             occ_correct += u64::from(gt_occ == pred_occ);
             visible_count += u64::from(visible);
             let d2 = dist_sq(i, t);
-            let multiplier = f64::from(gt(i, t)[2]) / mean_focal;
+            let depth = threshold_depth.as_ref().map_or(gt(i, t)[2], |d| d[[i, t]]);
+            let multiplier = f64::from(depth) / mean_focal;
             for k in 0..k_count {
                 let th_sq = match &fixed_sq {
                     Some(v) => v[k],
