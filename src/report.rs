@@ -44,6 +44,10 @@ pub struct BundleRow {
     pub frame_ms: Vec<f64>,
     /// Scores (fractions): keys `all`, `static`, `dynamic` -> AJ / delta_avg / OA.
     pub scores: std::collections::BTreeMap<String, [f64; 3]>,
+    /// 3D scores (fractions; datasets with 3D ground truth, `eval --3d`): keys `all`,
+    /// `static`, `dynamic` -> tapnet's 3D-AJ / APD and the paper's APD (0.1 - 1 m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scores_3d: Option<std::collections::BTreeMap<String, [f64; 3]>>,
     /// Predictions file the worker wrote.
     pub predictions: PathBuf,
     /// Fidelity to the reference bundle (filled by the parent).
@@ -90,15 +94,26 @@ fn median(v: &[f64]) -> f64 {
     }
 }
 
+/// Whether `dataset`'s videos carry what `eval --3d` needs (checked on the first video).
+pub fn has_3d_truth(dataset: &Path) -> Result<bool> {
+    let ds = data::open(dataset, Format::Auto)?;
+    if ds.is_empty() {
+        return Ok(false);
+    }
+    Ok(eval::three_d::check_truth(&ds.video(0)?).is_ok())
+}
+
 /// The worker: measures `bundle` on `dataset` and returns its row (predictions written to
 /// `predictions`, which must not exist). Latency: the first `latency_frames` frames of the
-/// first video streamed (the first untimed), one thread.
+/// first video streamed (the first untimed), one thread. With `three_d`, the accuracy run
+/// also scores the model's own 3D tracks (its pointmap graph loaded for it).
 pub fn run_worker(
     dataset: &Path,
     bundle_dir: &Path,
     predictions: &Path,
     threads: usize,
     latency_frames: usize,
+    three_d: bool,
     progress: &mut dyn FnMut(&str),
 ) -> Result<BundleRow> {
     if latency_frames < 2 {
@@ -147,18 +162,25 @@ pub fn run_worker(
 
     // Accuracy on the whole dataset.
     let net = Arc::try_unwrap(net).map_err(|_| Error::Invalid("network still shared".into()))?;
-    let mut tracker = ModelTracker::with_options(
-        net,
-        TrackerOptions {
-            threads: threads.max(1),
-            ..TrackerOptions::default()
-        },
-    );
+    let opts = TrackerOptions {
+        threads: threads.max(1),
+        three_d,
+        ..TrackerOptions::default()
+    };
+    let mut tracker = if three_d {
+        drop(net);
+        ModelTracker::load(&bundle, opts)?
+    } else {
+        ModelTracker::with_options(net, opts)
+    };
     let mut writer = PredictionWriter::create(predictions)?;
-    let report = eval::evaluate(
+    let opts_3d = eval::three_d::Options3d::default();
+    let report = eval::evaluate_with(
         ds.as_ref(),
         &mut tracker,
         QueryMode::First,
+        eval::Shard::ALL,
+        three_d.then_some(&opts_3d),
         Some(&mut writer),
         &mut |name| progress(name),
     )?;
@@ -178,6 +200,28 @@ pub fn run_worker(
     if let Some(s) = &report.static_ {
         scores.insert("static".to_string(), triple(s));
     }
+    let scores_3d = report.three_d.as_ref().map(|r| {
+        let t = |m: &eval::three_d::Scores3d| {
+            [
+                m.tapnet.get("average_jaccard").unwrap_or(f64::NAN),
+                m.tapnet
+                    .get("average_pts_within_thresh")
+                    .unwrap_or(f64::NAN),
+                m.pointst3r
+                    .get("average_pts_within_thresh")
+                    .unwrap_or(f64::NAN),
+            ]
+        };
+        let mut s = std::collections::BTreeMap::new();
+        s.insert("all".to_string(), t(&r.mean));
+        if let Some(d) = &r.dynamic {
+            s.insert("dynamic".to_string(), t(d));
+        }
+        if let Some(st) = &r.static_ {
+            s.insert("static".to_string(), t(st));
+        }
+        s
+    });
     Ok(BundleRow {
         bundle: bundle_dir.to_path_buf(),
         name: m.name.clone(),
@@ -188,6 +232,7 @@ pub fn run_worker(
         ms_per_frame: median(&frame_ms),
         frame_ms,
         scores,
+        scores_3d,
         predictions: predictions.to_path_buf(),
         fidelity: None,
     })
@@ -287,8 +332,13 @@ pub fn markdown(rows: &[BundleRow], dataset: &Path, cpu: &str) -> String {
         dataset.display(),
         rows.first().map_or(0, |r| r.frame_ms.len())
     );
-    s += "| bundle | precision | MB | peak RSS MB | load s | ms/frame | AJ | delta_avg | OA | AJ dyn | delta_avg dyn | OA dyn | AJ static | delta_avg static | OA static | within 1 px | within 2 px | desc cosine |\n";
-    s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+    let with_3d = rows.iter().any(|r| r.scores_3d.is_some());
+    s += "| bundle | precision | MB | peak RSS MB | load s | ms/frame | AJ | delta_avg | OA | AJ dyn | delta_avg dyn | OA dyn | AJ static | delta_avg static | OA static | within 1 px | within 2 px | desc cosine |";
+    s += if with_3d {
+        " 3D-AJ | APD 3D | APD 0.1-1 m | APD 3D dyn | APD 0.1-1 m dyn |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    } else {
+        "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    };
     for r in rows {
         let g = |k: &str, i: usize| {
             r.scores
@@ -303,9 +353,27 @@ pub fn markdown(rows: &[BundleRow], dataset: &Path, cpu: &str) -> String {
             ),
             None => ("ref".into(), "ref".into(), "ref".into()),
         };
+        let g3 = |k: &str, i: usize| {
+            r.scores_3d
+                .as_ref()
+                .and_then(|m| m.get(k))
+                .map_or("-".to_string(), |v| format!("{:.2}", v[i] * 100.0))
+        };
+        let cols_3d = if with_3d {
+            format!(
+                " {} | {} | {} | {} | {} |",
+                g3("all", 0),
+                g3("all", 1),
+                g3("all", 2),
+                g3("dynamic", 1),
+                g3("dynamic", 2)
+            )
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             s,
-            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {f1} | {f2} | {fc} |",
+            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {f1} | {f2} | {fc} |{cols_3d}",
             r.name,
             r.precision,
             r.bytes as f64 / 1e6,
@@ -418,6 +486,7 @@ mod tests {
             ms_per_frame: ms,
             frame_ms: vec![ms],
             scores,
+            scores_3d: None,
             predictions: "p.npz".into(),
             fidelity: None,
         }
@@ -445,5 +514,32 @@ mod tests {
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
         assert_eq!(svg.matches("<circle").count(), 2);
         assert!(svg.contains("a&lt;fp32&gt;"), "names are escaped");
+        assert!(!md.contains("APD"), "no 3D columns without 3D scores");
+    }
+
+    #[test]
+    fn table_gains_3d_columns_when_a_row_has_them() {
+        let mut a = row("a", 80.0, 0.117);
+        let mut s3 = std::collections::BTreeMap::new();
+        s3.insert("all".to_string(), [0.01, 0.02, 0.3]);
+        s3.insert("dynamic".to_string(), [0.0, 0.04, 0.5]);
+        a.scores_3d = Some(s3);
+        let md = markdown(&[a, row("b", 50.0, 0.1)], Path::new("data/val"), "test CPU");
+        let header = md.lines().find(|l| l.starts_with("| bundle")).unwrap();
+        let sep = md.lines().find(|l| l.starts_with("|---")).unwrap();
+        let cols = |l: &str| l.matches('|').count();
+        assert!(header.contains("APD 0.1-1 m dyn"), "{md}");
+        for l in md
+            .lines()
+            .filter(|l| l.starts_with("| a |") || l.starts_with("| b |"))
+        {
+            assert_eq!(cols(l), cols(header), "{l}");
+        }
+        assert_eq!(cols(sep), cols(header));
+        assert!(
+            md.contains("| 1.00 | 2.00 | 30.00 | 4.00 | 50.00 |"),
+            "{md}"
+        );
+        assert!(md.contains("| - | - | - | - | - |"), "{md}");
     }
 }

@@ -31,6 +31,10 @@ pub struct ReportArgs {
     /// Replace an earlier report in --out.
     #[arg(long)]
     force: bool,
+    /// Leave out the 3D columns on a dataset with 3D ground truth (they run each bundle's
+    /// pointmap graph too, about doubling the scoring time).
+    #[arg(long)]
+    no_3d: bool,
 }
 
 #[derive(Args)]
@@ -47,6 +51,8 @@ pub struct ReportWorkerArgs {
     threads: usize,
     #[arg(long, default_value_t = pointst3r::report::LATENCY_FRAMES)]
     latency_frames: usize,
+    #[arg(long = "3d")]
+    three_d: bool,
 }
 
 pub fn cmd_report(a: ReportArgs) -> Result<()> {
@@ -83,6 +89,16 @@ pub fn cmd_report(a: ReportArgs) -> Result<()> {
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let three_d = !a.no_3d
+        && report::has_3d_truth(&a.dataset)
+            .with_context(|| format!("opening dataset {}", a.dataset.display()))?;
+    if three_d {
+        eprintln!(
+            "{} has 3D ground truth: the 3D columns run each bundle's pointmap graph too \
+             (--no-3d leaves them out)",
+            a.dataset.display()
+        );
+    }
     let exe = std::env::current_exe().context("locating the pointst3r executable")?;
     let pb = bar(a.models.len() as u64, "bundles");
     let mut rows: Vec<BundleRow> = Vec::new();
@@ -90,8 +106,13 @@ pub fn cmd_report(a: ReportArgs) -> Result<()> {
         pb.set_message(m.display().to_string());
         let json = work.join(format!("{i}.json"));
         let preds = work.join(format!("{i}.npz"));
-        let status = std::process::Command::new(&exe)
-            .arg("report-worker")
+        let mut cmd = std::process::Command::new(&exe);
+        if three_d {
+            cmd.arg("report-worker").arg("--3d");
+        } else {
+            cmd.arg("report-worker");
+        }
+        let status = cmd
             .arg("--dataset")
             .arg(&a.dataset)
             .arg("--model")
@@ -170,6 +191,7 @@ pub fn cmd_report_worker(a: ReportWorkerArgs) -> Result<()> {
         &a.predictions,
         a.threads,
         a.latency_frames,
+        a.three_d,
         &mut |m| eprintln!("  {}: {m}", a.model.display()),
     )?;
     io::write_atomic(&a.json, serde_json::to_string_pretty(&row)?.as_bytes())
