@@ -1,6 +1,7 @@
 //! The decoders of the matcher's output on the committed model and the bundled clip: the
 //! Viterbi decoder with one candidate is the argmax, bit for bit; its provisional points are
-//! the argmax; with its defaults it jumps less; and what it cannot do yet is refused.
+//! the argmax; with its defaults it jumps less; with 3D on, each picked candidate carries the
+//! pointmap's position at it; and what it cannot do yet is refused.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -134,6 +135,62 @@ fn viterbi_provisional_points_are_the_argmax() {
         };
         assert_eq!(bits(a.frame(t).unwrap()), bits(v.frame(t).unwrap()));
     }
+}
+
+#[test]
+fn viterbi_3d_points_are_the_pointmap_at_the_picked_candidate() {
+    let bundle = Bundle::open(root().join("models/pointst3r-small")).unwrap();
+    let net = Arc::new(
+        Network::load_with(
+            &bundle,
+            pointst3r::LoadOptions {
+                pointmap: true,
+                ..Default::default()
+            },
+        )
+        .unwrap(),
+    );
+    let frames = clip(12);
+    let size = frames[0].dimensions();
+    let run = |decode| {
+        let opts = TrackerOptions {
+            decode,
+            three_d: true,
+            threads: 2,
+            ..TrackerOptions::default()
+        };
+        let mut t = PointTracker::new(net.clone(), size, &queries(size), opts).unwrap();
+        t.push_frames(&frames).unwrap();
+        t.tracks().unwrap()
+    };
+    let argmax = run(Decode::Argmax);
+    let one = run(Decode::Viterbi(ViterbiParams {
+        k: 1,
+        ..Default::default()
+    }));
+    let full = run(Decode::Viterbi(ViterbiParams::default()));
+    let (mut same, mut moved) = (0, 0);
+    for i in 0..argmax.num_queries() {
+        for f in 0..argmax.num_frames() {
+            let (a, b, c) = (argmax.get(i, f), one.get(i, f), full.get(i, f));
+            let bits = |p: &pointst3r::TrackPoint| p.xyz.map(f32::to_bits);
+            assert!(a.xyz.iter().all(|v| v.is_finite()), "query {i} frame {f}");
+            // One candidate: the argmax's 3D bits too.
+            assert_eq!(bits(&a), bits(&b), "query {i} frame {f}");
+            assert!(c.xyz.iter().all(|v| v.is_finite()));
+            // Where the path keeps the argmax's pixel it keeps its 3D point; elsewhere the
+            // 3D point moves with the pick (the query frame's own point is the same in all).
+            if a.x == c.x && a.y == c.y {
+                assert_eq!(bits(&a), bits(&c), "query {i} frame {f}");
+                same += 1;
+            } else {
+                assert_ne!(bits(&a), bits(&c), "query {i} frame {f}");
+                moved += 1;
+            }
+        }
+    }
+    eprintln!("3D points kept {same}, moved with the path {moved}");
+    assert!(moved > 0 && same > 0);
 }
 
 #[test]

@@ -89,6 +89,8 @@ pub struct Candidate {
     pub x: f32,
     pub y: f32,
     pub score: f32,
+    /// The pointmap's 3D position at the candidate (query camera; NaN unless 3D is on).
+    pub xyz: [f32; 3],
 }
 
 impl Candidate {
@@ -97,6 +99,7 @@ impl Candidate {
         x: f32::NAN,
         y: f32::NAN,
         score: f32::NEG_INFINITY,
+        xyz: [f32::NAN; 3],
     };
 
     pub fn is_none(&self) -> bool {
@@ -260,7 +263,12 @@ mod tests {
     use super::*;
 
     fn cand(x: f32, y: f32, score: f32) -> Candidate {
-        Candidate { x, y, score }
+        Candidate {
+            x,
+            y,
+            score,
+            xyz: [f32::NAN; 3],
+        }
     }
 
     /// Every path enumerated: the cost of picking `path` (the module's definition, written

@@ -116,12 +116,6 @@ impl PointTracker {
                         .into(),
                 ));
             }
-            if opts.three_d {
-                return Err(Error::Invalid(
-                    "3D output is not available with the Viterbi decoder yet: use the argmax"
-                        .into(),
-                ));
-            }
         }
         let kk = opts.decode.candidates();
         let viterbi = matches!(opts.decode, Decode::Viterbi(_));
@@ -587,6 +581,7 @@ impl PointTracker {
                         pt.x = c.x;
                         pt.y = c.y;
                         pt.score = c.score;
+                        pt.xyz = c.xyz;
                     }
                 }
             }

@@ -159,10 +159,6 @@ impl PairMatcher {
         if self.viterbi {
             // Candidates for the Viterbi decoder: the k best local maxima of each query's
             // whole cosine map; the provisional point is the best of them (the argmax).
-            debug_assert!(
-                pm.is_none(),
-                "3D with the Viterbi decoder is refused at setup"
-            );
             let (hw, kk) = (w * h, self.k);
             self.matcher.normalise(n)?;
             for b0 in (0..n).step_by(BLOCK) {
@@ -191,20 +187,32 @@ impl PairMatcher {
                                 fy += parabola_offset(s[p - w], score, s[p + w]);
                             }
                         }
+                        let mut xyz = [f32::NAN; 3];
+                        if let Some(pm) = pm {
+                            xyz.copy_from_slice(&pm.pts3d2()[p * 3..p * 3 + 3]);
+                        }
                         *cand = Candidate {
                             x: ((f64::from(fx) + self.shift) * sx) as f32,
                             y: ((f64::from(fy) + self.shift) * sy) as f32,
                             score,
+                            xyz,
                         };
                     }
                     let best = cs[0];
-                    let visible = vis.is_some_and(|v| v[group.pixel[k]] > 0.0);
+                    let px = group.pixel[k];
+                    let visible = vis.is_some_and(|v| v[px] > 0.0);
+                    if let Some(pm) = pm {
+                        // As the argmax path: the latest pair's estimate.
+                        query_row[i]
+                            .xyz
+                            .copy_from_slice(&pm.pts3d1()[px * 3..px * 3 + 3]);
+                    }
                     row[i] = TrackPoint {
                         x: best.x,
                         y: best.y,
                         visible: vis.is_none() || visible,
                         score: best.score,
-                        xyz: [f32::NAN; 3],
+                        xyz: best.xyz,
                     };
                 }
             }
