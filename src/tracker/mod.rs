@@ -527,7 +527,8 @@ impl PointTracker {
         }
         if self.base > 0 {
             return Err(Error::Invalid(format!(
-                "the points of frames 0..{} were dropped (history {:?}): read frame(t) while                  streaming, or keep every frame (history None)",
+                "the points of frames 0..{} were dropped (history {:?}): read frame(t) while \
+                 streaming, or keep every frame (history None)",
                 self.base, self.opts.history
             )));
         }
@@ -536,7 +537,8 @@ impl PointTracker {
             p.validate().map_err(Error::Invalid)?;
             if !self.pm.viterbi || p.k > self.pm.k {
                 return Err(Error::Invalid(format!(
-                    "Viterbi decoding with {} candidates needs a tracker set up to keep at least                      that many (Decode::Viterbi, k >= {}); this one keeps {}",
+                    "Viterbi decoding with {} candidates needs a tracker set up to keep at least \
+                     that many (Decode::Viterbi, k >= {}); this one keeps {}",
                     p.k,
                     p.k,
                     if self.pm.viterbi { self.pm.k } else { 0 }
