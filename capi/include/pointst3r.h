@@ -28,6 +28,29 @@ typedef struct Pt3Tracker Pt3Tracker;
 typedef int Pt3Status;
 
 /**
+ * Parameters of the Viterbi decoder (README "Decoding"); [`pt3_viterbi_defaults`] fills the
+ * defaults of `pointst3r track --decode viterbi`.
+ */
+typedef struct Pt3Viterbi {
+  /**
+   * Candidates (local maxima of the cosine map) per query and frame, 1 to 64.
+   */
+  uint32_t k;
+  /**
+   * Motion scale, pixels at 256 wide.
+   */
+  float sigma;
+  /**
+   * Largest step between visible frames, pixels at 256 wide.
+   */
+  float cap;
+  /**
+   * Temperature of the match scores.
+   */
+  float temperature;
+} Pt3Viterbi;
+
+/**
  * One query in one frame.
  */
 typedef struct Pt3Point {
@@ -143,6 +166,35 @@ Pt3Status pt3_tracker_new(const struct Pt3Model *model,
                           uint32_t threads,
                           int three_d,
                           struct Pt3Tracker **out);
+
+/**
+ * Fills `out` with the Viterbi decoder's defaults (those of `pointst3r track --decode
+ * viterbi`).
+ */
+Pt3Status pt3_viterbi_defaults(struct Pt3Viterbi *out);
+
+/**
+ * As [`pt3_tracker_new`], with the Viterbi decoder (`viterbi`: its parameters, from
+ * [`pt3_viterbi_defaults`] or your own): [`pt3_tracker_points`] gives each frame's provisional
+ * (argmax) points while frames arrive, and after [`pt3_tracker_decode`] the path's. Keeps
+ * every frame (no history).
+ */
+Pt3Status pt3_tracker_new_viterbi(const struct Pt3Model *model,
+                                  uint32_t width,
+                                  uint32_t height,
+                                  const float *queries,
+                                  size_t n_queries,
+                                  uint32_t threads,
+                                  int three_d,
+                                  const struct Pt3Viterbi *viterbi,
+                                  struct Pt3Tracker **out);
+
+/**
+ * Decodes every frame pushed so far along the Viterbi path (a tracker from
+ * [`pt3_tracker_new_viterbi`], every query's frame arrived): [`pt3_tracker_points`] then
+ * reads the path's points until the next push. The network does not run again.
+ */
+Pt3Status pt3_tracker_decode(struct Pt3Tracker *tracker);
 
 /**
  * Pushes the next frame: `rgb` holds `height` rows of `width` RGB8 pixels, row `y` starting

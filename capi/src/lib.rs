@@ -20,7 +20,9 @@ use std::sync::Arc;
 
 use pointst3r::runtime::{bundle, FrameView};
 use pointst3r::Error;
-use pointst3r::{Bundle, Network, PointTracker, Query, TrackerOptions};
+use pointst3r::{
+    Bundle, Decode, Network, PointTracker, Query, TrackPoint, TrackerOptions, Tracks, ViterbiParams,
+};
 
 /// A status code: 0 is success, anything else an error whose message [`pt3_last_error`] gives.
 pub type Pt3Status = c_int;
@@ -53,6 +55,24 @@ pub struct Pt3Tracker {
     size: (u32, u32),
     /// Frame buffer reused for pushes whose rows are padded (packed rows are read in place).
     scratch: Option<image::RgbImage>,
+    /// The Viterbi path of every frame pushed so far ([`pt3_tracker_decode`]); cleared by the
+    /// next push.
+    decoded: Option<Tracks>,
+}
+
+/// Parameters of the Viterbi decoder (README "Decoding"); [`pt3_viterbi_defaults`] fills the
+/// defaults of `pointst3r track --decode viterbi`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct Pt3Viterbi {
+    /// Candidates (local maxima of the cosine map) per query and frame, 1 to 64.
+    pub k: u32,
+    /// Motion scale, pixels at 256 wide.
+    pub sigma: f32,
+    /// Largest step between visible frames, pixels at 256 wide.
+    pub cap: f32,
+    /// Temperature of the match scores.
+    pub temperature: f32,
 }
 
 /// One query in one frame.
@@ -237,6 +257,33 @@ pub unsafe extern "C" fn pt3_tracker_new(
     three_d: c_int,
     out: *mut *mut Pt3Tracker,
 ) -> Pt3Status {
+    // SAFETY: the caller's pointers, passed on under the same contract.
+    unsafe {
+        tracker_new(
+            model,
+            (width, height),
+            queries,
+            n_queries,
+            threads,
+            three_d,
+            Decode::Argmax,
+            out,
+        )
+    }
+}
+
+/// [`pt3_tracker_new`] with a decoder.
+#[allow(clippy::too_many_arguments)]
+unsafe fn tracker_new(
+    model: *const Pt3Model,
+    (width, height): (u32, u32),
+    queries: *const f32,
+    n_queries: usize,
+    threads: u32,
+    three_d: c_int,
+    decode: Decode,
+    out: *mut *mut Pt3Tracker,
+) -> Pt3Status {
     guard(|| {
         if out.is_null() {
             return Err(null("out"));
@@ -273,6 +320,7 @@ pub unsafe extern "C" fn pt3_tracker_new(
         }
         let mut opts = TrackerOptions {
             three_d: three_d != 0,
+            decode,
             ..TrackerOptions::default()
         };
         if threads > 0 {
@@ -283,9 +331,97 @@ pub unsafe extern "C" fn pt3_tracker_new(
             tracker,
             size: (width, height),
             scratch: None,
+            decoded: None,
         });
         // SAFETY: checked non-null above.
         unsafe { *out = Box::into_raw(t) };
+        Ok(())
+    })
+}
+
+/// Fills `out` with the Viterbi decoder's defaults (those of `pointst3r track --decode
+/// viterbi`).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_viterbi_defaults(out: *mut Pt3Viterbi) -> Pt3Status {
+    guard(|| {
+        if out.is_null() {
+            return Err(null("out"));
+        }
+        let d = ViterbiParams::default();
+        // SAFETY: checked non-null; a writable Pt3Viterbi (the header's contract).
+        unsafe {
+            *out = Pt3Viterbi {
+                k: d.k as u32,
+                sigma: d.sigma,
+                cap: d.cap,
+                temperature: d.temperature,
+            }
+        };
+        Ok(())
+    })
+}
+
+/// As [`pt3_tracker_new`], with the Viterbi decoder (`viterbi`: its parameters, from
+/// [`pt3_viterbi_defaults`] or your own): [`pt3_tracker_points`] gives each frame's provisional
+/// (argmax) points while frames arrive, and after [`pt3_tracker_decode`] the path's. Keeps
+/// every frame (no history).
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn pt3_tracker_new_viterbi(
+    model: *const Pt3Model,
+    width: u32,
+    height: u32,
+    queries: *const f32,
+    n_queries: usize,
+    threads: u32,
+    three_d: c_int,
+    viterbi: *const Pt3Viterbi,
+    out: *mut *mut Pt3Tracker,
+) -> Pt3Status {
+    // SAFETY: a readable Pt3Viterbi or null (the header's contract).
+    let Some(v) = (unsafe { viterbi.as_ref() }).copied() else {
+        return guard(|| Err(null("viterbi")));
+    };
+    let p = ViterbiParams {
+        k: v.k as usize,
+        sigma: v.sigma,
+        cap: v.cap,
+        temperature: v.temperature,
+    };
+    if let Err(e) = p.validate() {
+        return guard(|| Err(invalid(e)));
+    }
+    // SAFETY: the caller's pointers, passed on under the same contract.
+    unsafe {
+        tracker_new(
+            model,
+            (width, height),
+            queries,
+            n_queries,
+            threads,
+            three_d,
+            Decode::Viterbi(p),
+            out,
+        )
+    }
+}
+
+/// Decodes every frame pushed so far along the Viterbi path (a tracker from
+/// [`pt3_tracker_new_viterbi`], every query's frame arrived): [`pt3_tracker_points`] then
+/// reads the path's points until the next push. The network does not run again.
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_decode(tracker: *mut Pt3Tracker) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null.
+        let t = unsafe { tracker.as_mut() }.ok_or_else(|| null("tracker"))?;
+        let decode = t.tracker.options().decode;
+        if !matches!(decode, Decode::Viterbi(_)) {
+            return Err(invalid(
+                "this tracker decodes each frame on its own (argmax): make it with \
+                 pt3_tracker_new_viterbi to decode a path",
+            ));
+        }
+        t.decoded = Some(t.tracker.tracks_decoded(&decode)?);
         Ok(())
     })
 }
@@ -329,6 +465,8 @@ pub unsafe extern "C" fn pt3_tracker_push_frame(
         // SAFETY: non-null; the caller provides `(height - 1) * stride + 3 * width` readable
         // bytes (the header's contract); the length is checked for overflow above.
         let src = unsafe { std::slice::from_raw_parts(rgb, total) };
+        // A path decoded earlier does not cover the new frame.
+        t.decoded = None;
         let idx = if stride == row {
             // Packed rows: tracked in place, no copy.
             let view = FrameView::from_raw(width, height, src)
@@ -379,12 +517,19 @@ pub unsafe extern "C" fn pt3_tracker_points(
                 "frame {f} has not been pushed ({frames} frames so far)"
             )));
         }
-        let points = t.tracker.frame(f).ok_or_else(|| {
-            invalid(format!(
-                "frame {f}'s points were dropped (history); frames {}.. are kept",
-                t.tracker.first_kept_frame()
-            ))
-        })?;
+        let path: Vec<TrackPoint>;
+        let points: &[TrackPoint] = match &t.decoded {
+            Some(d) => {
+                path = (0..d.num_queries()).map(|i| d.get(i, f)).collect();
+                &path
+            }
+            None => t.tracker.frame(f).ok_or_else(|| {
+                invalid(format!(
+                    "frame {f}'s points were dropped (history); frames {}.. are kept",
+                    t.tracker.first_kept_frame()
+                ))
+            })?,
+        };
         let n = t.tracker.num_queries();
         if capacity < n {
             return Err(Fail(

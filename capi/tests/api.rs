@@ -217,3 +217,117 @@ fn padded_rows_equal_packed_rows_and_bad_calls_are_refused() {
         assert!(model.is_null());
     }
 }
+
+#[test]
+fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
+    use pointst3r::{Bundle, Decode, Network, PointTracker, Query, TrackerOptions, ViterbiParams};
+    let frames: Vec<_> = (0..6).map(frame).collect();
+    let (w, h) = (frames[0].1, frames[0].2);
+    let q = [
+        0.0f32, 489.6, 93.1, 0.0, 120.0, 300.0, 2.0, 355.7, 344.7, 0.0, 250.0, 200.0,
+    ];
+    let n = q.len() / 3;
+    // The library's own decoding of the same queries, argmax and path.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let net = std::sync::Arc::new(
+        Network::load(&Bundle::open(root.join("models/pointst3r-small")).unwrap()).unwrap(),
+    );
+    let queries: Vec<Query> = q
+        .chunks(3)
+        .map(|r| Query {
+            t: r[0] as usize,
+            x: r[1],
+            y: r[2],
+        })
+        .collect();
+    let imgs: Vec<image::RgbImage> = frames
+        .iter()
+        .map(|(v, w, h)| image::RgbImage::from_raw(*w, *h, v.clone()).unwrap())
+        .collect();
+    let lib = |decode| {
+        let opts = TrackerOptions {
+            decode,
+            threads: 1,
+            ..TrackerOptions::default()
+        };
+        let mut t = PointTracker::new(net.clone(), (w, h), &queries, opts).unwrap();
+        t.push_frames(&imgs).unwrap();
+        t.tracks().unwrap()
+    };
+    let (argmax, path) = (
+        lib(Decode::Argmax),
+        lib(Decode::Viterbi(ViterbiParams::default())),
+    );
+    // SAFETY: every pointer below is valid for what the header says each call reads/writes.
+    unsafe {
+        let mut model = null_mut();
+        assert_eq!(pt3_model_open(null(), null(), 0, &mut model), PT3_OK);
+        let mut v = Pt3Viterbi {
+            k: 0,
+            sigma: 0.0,
+            cap: 0.0,
+            temperature: 0.0,
+        };
+        assert_eq!(pt3_viterbi_defaults(&mut v), PT3_OK);
+        assert_eq!(v.k as usize, ViterbiParams::default().k);
+        let mut t = null_mut();
+        assert_eq!(
+            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &v, &mut t),
+            PT3_OK,
+            "{}",
+            last()
+        );
+        let mut pts = vec![NAN_POINT; n];
+        for (rgb, _, _) in &frames {
+            assert_eq!(
+                pt3_tracker_push_frame(t, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
+                PT3_OK
+            );
+        }
+        let read = |t: *mut Pt3Tracker, f: usize, pts: &mut Vec<Pt3Point>| {
+            assert_eq!(pt3_tracker_points(t, f, pts.as_mut_ptr(), n), PT3_OK);
+        };
+        // Before decoding: the provisional points are the argmax's.
+        for f in 0..frames.len() {
+            read(t, f, &mut pts);
+            for (i, p) in pts.iter().enumerate() {
+                assert_eq!((p.x, p.y), (argmax.get(i, f).x, argmax.get(i, f).y));
+            }
+        }
+        assert_eq!(pt3_tracker_decode(t), PT3_OK, "{}", last());
+        let mut moved = 0;
+        for f in 0..frames.len() {
+            read(t, f, &mut pts);
+            for (i, p) in pts.iter().enumerate() {
+                let want = path.get(i, f);
+                assert_eq!((p.x, p.y, p.visible != 0), (want.x, want.y, want.visible));
+                moved += usize::from((p.x, p.y) != (argmax.get(i, f).x, argmax.get(i, f).y));
+            }
+        }
+        eprintln!("points the path moved: {moved}");
+        // Bad calls.
+        let mut other = null_mut();
+        assert_eq!(
+            pt3_tracker_new(model, w, h, q.as_ptr(), n, 1, 0, &mut other),
+            PT3_OK
+        );
+        assert_eq!(pt3_tracker_decode(other), PT3_ERR_INVALID);
+        assert!(last().contains("pt3_tracker_new_viterbi"), "{}", last());
+        let bad = Pt3Viterbi { k: 0, ..v };
+        let mut none = null_mut();
+        assert_eq!(
+            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &bad, &mut none),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("viterbi k 0"), "{}", last());
+        assert!(none.is_null());
+        assert_eq!(
+            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, null(), &mut none),
+            PT3_ERR_NULL
+        );
+        assert_eq!(pt3_tracker_decode(null_mut()), PT3_ERR_NULL);
+        pt3_tracker_free(other);
+        pt3_tracker_free(t);
+        pt3_model_free(model);
+    }
+}

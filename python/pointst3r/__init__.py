@@ -100,6 +100,12 @@ class Tracker:
     threads: frame pairs decoded at once (None: the number of cores). three_d: also return each
     point's 3D position in its query frame's camera (runs the pointmap graph). refine: sub-pixel
     refinement of each match (off in the paper's procedure).
+    decode: "argmax" (the paper's: each frame's best match on its own) or "viterbi" (a path
+    through each query's best local maxima along the video; README "Decoding"), with its
+    parameters viterbi_k (candidates per frame), viterbi_sigma (motion scale, px at 256 wide),
+    viterbi_cap (largest step, px at 256 wide) and viterbi_temperature (None: the defaults of
+    `pointst3r track --decode viterbi`). With "viterbi", `push_frame` returns each frame's
+    provisional (argmax) points and `track` / `result` the path.
     """
 
     def __init__(
@@ -109,6 +115,11 @@ class Tracker:
         threads: Optional[int] = None,
         three_d: bool = False,
         refine: bool = False,
+        decode: str = "argmax",
+        viterbi_k: Optional[int] = None,
+        viterbi_sigma: Optional[float] = None,
+        viterbi_cap: Optional[float] = None,
+        viterbi_temperature: Optional[float] = None,
     ):
         if precision not in _PRECISIONS:
             raise ValueError(f"precision {precision!r}: give one of {', '.join(_PRECISIONS)}")
@@ -124,6 +135,11 @@ class Tracker:
             threads,
             bool(three_d),
             bool(refine),
+            decode,
+            viterbi_k,
+            viterbi_sigma,
+            viterbi_cap,
+            viterbi_temperature,
         )
 
     @property
@@ -142,6 +158,11 @@ class Tracker:
     @property
     def three_d(self) -> bool:
         return self._t.three_d
+
+    @property
+    def decode(self) -> str:
+        """"argmax" or "viterbi"."""
+        return self._t.decode
 
     def track(self, video, queries):
         """Tracks `queries` ([N, 3] of (t, x, y): the frame each starts in and the point, raster

@@ -21,7 +21,8 @@ use pointst3r::metrics::{self, QueryMode};
 use pointst3r::runtime::{bundle, FrameView};
 use pointst3r::Error;
 use pointst3r::{
-    Bundle, LoadOptions, ModelTracker, Network, PointTracker, Query, TrackPoint, TrackerOptions,
+    Bundle, Decode, LoadOptions, ModelTracker, Network, PointTracker, Query, TrackPoint,
+    TrackerOptions, ViterbiParams,
 };
 
 /// The library's error as the Python exception a Python user expects.
@@ -164,7 +165,10 @@ struct Tracker {
 #[pymethods]
 impl Tracker {
     #[new]
-    #[pyo3(signature = (model=None, precision=None, threads=None, three_d=false, refine=false))]
+    #[pyo3(signature = (model=None, precision=None, threads=None, three_d=false, refine=false,
+        decode="argmax", viterbi_k=None, viterbi_sigma=None, viterbi_cap=None,
+        viterbi_temperature=None))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         model: Option<PathBuf>,
@@ -172,7 +176,42 @@ impl Tracker {
         threads: Option<usize>,
         three_d: bool,
         refine: bool,
+        decode: &str,
+        viterbi_k: Option<usize>,
+        viterbi_sigma: Option<f32>,
+        viterbi_cap: Option<f32>,
+        viterbi_temperature: Option<f32>,
     ) -> PyResult<Self> {
+        let decode = match decode {
+            "argmax" => {
+                if viterbi_k.is_some()
+                    || viterbi_sigma.is_some()
+                    || viterbi_cap.is_some()
+                    || viterbi_temperature.is_some()
+                {
+                    return Err(PyValueError::new_err(
+                        "viterbi_* parameters need decode=\"viterbi\"",
+                    ));
+                }
+                Decode::Argmax
+            }
+            "viterbi" => {
+                let d = ViterbiParams::default();
+                let p = ViterbiParams {
+                    k: viterbi_k.unwrap_or(d.k),
+                    sigma: viterbi_sigma.unwrap_or(d.sigma),
+                    cap: viterbi_cap.unwrap_or(d.cap),
+                    temperature: viterbi_temperature.unwrap_or(d.temperature),
+                };
+                p.validate().map_err(PyValueError::new_err)?;
+                Decode::Viterbi(p)
+            }
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "decode `{other}`: give \"argmax\" or \"viterbi\""
+                )))
+            }
+        };
         let dir = match model {
             Some(d) => d,
             None => bundle::default_dir(precision.as_deref()).map_err(py_err)?,
@@ -180,6 +219,7 @@ impl Tracker {
         let mut opts = TrackerOptions {
             three_d,
             refine,
+            decode,
             ..TrackerOptions::default()
         };
         if let Some(n) = threads {
@@ -230,6 +270,15 @@ impl Tracker {
     #[getter]
     fn threads(&self) -> usize {
         self.model.options().threads
+    }
+
+    /// "argmax" or "viterbi".
+    #[getter]
+    fn decode(&self) -> &'static str {
+        match self.model.options().decode {
+            Decode::Argmax => "argmax",
+            Decode::Viterbi(_) => "viterbi",
+        }
     }
 
     /// Batch: tracks `queries` (float32 [N, 3] of (t, x, y)) through `video` (contiguous uint8

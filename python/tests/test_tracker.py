@@ -189,3 +189,38 @@ def test_bad_input_raises(tmp_path, tracker, clip_frames, clip_queries):
     t3 = pointst3r.Tracker(three_d=True, threads=2)
     tracks, visible, scores, xyz = t3.track(video[:2], q)
     assert xyz.shape == (2, 2, 3) and np.isfinite(xyz[:, 1]).all()
+
+
+def test_viterbi_decode_equals_the_cli(tmp_path, clip_frames, clip_queries):
+    """decode="viterbi": the CLI's `--decode viterbi` tracks; one candidate is the argmax;
+    streaming gives the provisional (argmax) points and `result()` the path."""
+    video, names = clip_frames
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for n in names:
+        shutil.copy(CLIP / n, frames / n)
+    out = tmp_path / "cli.npz"
+    run_cli("track", "--threads", "2", "--frames", frames, "--queries", CLIP / "queries.csv",
+            "--decode", "viterbi", "--out", out)
+    cli = np.load(out)
+    v = pointst3r.Tracker(threads=2, decode="viterbi")
+    assert v.decode == "viterbi"
+    tracks, visible, scores = v.track(video, clip_queries)
+    np.testing.assert_array_equal(tracks, cli["tracks"])
+    np.testing.assert_array_equal(visible, cli["visible"])
+    np.testing.assert_array_equal(scores, cli["scores"])
+    argmax = pointst3r.Tracker(threads=2).track(video, clip_queries)
+    one = pointst3r.Tracker(threads=2, decode="viterbi", viterbi_k=1).track(video, clip_queries)
+    for a, b in zip(argmax, one):
+        np.testing.assert_array_equal(a, b)
+    v.start(clip_queries)
+    for t, frame in enumerate(video):
+        xy, _, _ = v.push_frame(frame)
+        np.testing.assert_array_equal(xy, argmax[0][:, t])
+    np.testing.assert_array_equal(v.result()[0], tracks)
+    with pytest.raises(ValueError, match="viterbi"):
+        pointst3r.Tracker(decode="viterbi", viterbi_k=0)
+    with pytest.raises(ValueError, match="decode"):
+        pointst3r.Tracker(decode="beam")
+    with pytest.raises(ValueError, match="viterbi"):
+        pointst3r.Tracker(viterbi_sigma=3.0)

@@ -509,6 +509,11 @@ impl PointTracker {
         )
     }
 
+    /// The options this tracker was made with.
+    pub fn options(&self) -> &TrackerOptions {
+        &self.opts
+    }
+
     /// All tracks so far; an error if some query's frame never arrived, or if frames were
     /// dropped ([`TrackerOptions::history`]).
     pub fn tracks(&self) -> Result<Tracks> {
