@@ -225,3 +225,111 @@ fn viterbi_refuses_what_it_cannot_do_yet() {
     });
     assert!(e.contains("sigma"), "{e}");
 }
+
+fn lagged(
+    net: &Arc<Network>,
+    frames: &[image::RgbImage],
+    lag: usize,
+    history: Option<usize>,
+) -> (Vec<Vec<pointst3r::TrackPoint>>, PointTracker) {
+    let size = frames[0].dimensions();
+    let opts = TrackerOptions {
+        decode: Decode::Viterbi(ViterbiParams::default()),
+        lag: Some(lag),
+        history,
+        threads: 2,
+        ..TrackerOptions::default()
+    };
+    let mut t = PointTracker::new(net.clone(), size, &queries(size), opts).unwrap();
+    // What a streaming reader sees: each frame's points as they stand after every push.
+    let mut seen = Vec::new();
+    for f in frames {
+        let i = t.push_frame(f).unwrap();
+        seen.push(t.frame(i - i.min(lag)).unwrap().to_vec());
+    }
+    (seen, t)
+}
+
+#[test]
+fn fixed_lag_viterbi_is_final_after_the_lag_and_offline_with_a_long_lag() {
+    let net = net();
+    let frames = clip(16);
+    let offline = track(&net, &frames, Decode::Viterbi(ViterbiParams::default()));
+    let argmax = track(&net, &frames, Decode::Argmax);
+    let bits =
+        |p: &pointst3r::TrackPoint| (p.x.to_bits(), p.y.to_bits(), p.visible, p.score.to_bits());
+    // A lag longer than the video: nothing is final before the end, and the end is the
+    // offline path exactly (same recurrence, same ties).
+    let (_, long) = lagged(&net, &frames, 64, None);
+    let long = long.tracks().unwrap();
+    for i in 0..offline.num_queries() {
+        for f in 0..offline.num_frames() {
+            assert_eq!(
+                bits(&long.get(i, f)),
+                bits(&offline.get(i, f)),
+                "query {i} frame {f}"
+            );
+        }
+    }
+    // Lag 4: the frame 4 behind the newest is final when read, and stays so to the end.
+    let lag = 4;
+    let (seen, t) = lagged(&net, &frames, lag, None);
+    let end = t.tracks().unwrap();
+    let (mut differs_from_argmax, mut differs_from_offline) = (0, 0);
+    for (newest, row) in seen.iter().enumerate() {
+        let f = newest - newest.min(lag);
+        for (i, p) in row.iter().enumerate() {
+            // Queries starting at frame 11 are pending until it arrives.
+            if p.is_pending() {
+                continue;
+            }
+            assert_eq!(bits(p), bits(&end.get(i, f)), "query {i} frame {f}");
+        }
+    }
+    for i in 0..end.num_queries() {
+        for f in 0..end.num_frames() {
+            differs_from_argmax += usize::from(bits(&end.get(i, f)) != bits(&argmax.get(i, f)));
+            differs_from_offline += usize::from(bits(&end.get(i, f)) != bits(&offline.get(i, f)));
+        }
+    }
+    eprintln!("lag {lag}: points unlike the argmax {differs_from_argmax}, unlike offline {differs_from_offline}");
+    assert!(differs_from_argmax > 0, "the lagged path changed nothing");
+    // A bounded history streams the same points with flat memory.
+    let (seen_h, t_h) = lagged(&net, &frames, lag, Some(lag + 2));
+    assert!(t_h.first_kept_frame() > 0);
+    for (a, b) in seen.iter().zip(&seen_h) {
+        assert_eq!(
+            a.iter().map(bits).collect::<Vec<_>>(),
+            b.iter().map(bits).collect::<Vec<_>>()
+        );
+    }
+}
+
+#[test]
+fn lag_needs_viterbi_and_a_long_enough_history() {
+    let net = net();
+    let size = (256, 192);
+    let q = [Query {
+        t: 0,
+        x: 10.0,
+        y: 10.0,
+    }];
+    let err = |opts: TrackerOptions| {
+        PointTracker::new(net.clone(), size, &q, opts)
+            .err()
+            .expect("refused")
+            .to_string()
+    };
+    let e = err(TrackerOptions {
+        lag: Some(2),
+        ..TrackerOptions::default()
+    });
+    assert!(e.contains("Viterbi"), "{e}");
+    let e = err(TrackerOptions {
+        decode: Decode::Viterbi(ViterbiParams::default()),
+        lag: Some(4),
+        history: Some(4),
+        ..TrackerOptions::default()
+    });
+    assert!(e.contains("history 4") && e.contains("lag 4"), "{e}");
+}

@@ -138,7 +138,7 @@ fn eval_3d_reports_the_golden_values_and_writes_the_golden_input() {
     assert!(r.table().contains("camera taken as static"));
     // Same arrays, bit for bit, as the committed input of the golden values.
     let mut ours = NpzReader::open(&out).unwrap();
-    let mut theirs = NpzReader::open(&fixtures().join("metrics/eval3d_static.npz")).unwrap();
+    let mut theirs = NpzReader::open(fixtures().join("metrics/eval3d_static.npz")).unwrap();
     for clip in ["clip_a", "clip_b"] {
         for key in ["query_points", "tracks", "tracks_3d"] {
             let k = format!("{clip}/{key}");

@@ -48,6 +48,12 @@ typedef struct Pt3Viterbi {
    * Temperature of the match scores.
    */
   float temperature;
+  /**
+   * Streaming (fixed-lag smoothing): frame t's points are final once frame t + lag has been
+   * pushed, memory bounded by the lag (a history longer than it may be set); negative: the
+   * offline path, decoded by [`pt3_tracker_decode`] over the whole video.
+   */
+  int32_t lag;
 } Pt3Viterbi;
 
 /**
@@ -192,7 +198,9 @@ Pt3Status pt3_tracker_new_viterbi(const struct Pt3Model *model,
 /**
  * Decodes every frame pushed so far along the Viterbi path (a tracker from
  * [`pt3_tracker_new_viterbi`], every query's frame arrived): [`pt3_tracker_points`] then
- * reads the path's points until the next push. The network does not run again.
+ * reads the path's points until the next push. With a lag, the frames already final keep
+ * their points and the last `lag` frames are decoded as the stream's end allows. The network
+ * does not run again.
  */
 Pt3Status pt3_tracker_decode(struct Pt3Tracker *tracker);
 

@@ -73,6 +73,10 @@ pub struct Pt3Viterbi {
     pub cap: f32,
     /// Temperature of the match scores.
     pub temperature: f32,
+    /// Streaming (fixed-lag smoothing): frame t's points are final once frame t + lag has been
+    /// pushed, memory bounded by the lag (a history longer than it may be set); negative: the
+    /// offline path, decoded by [`pt3_tracker_decode`] over the whole video.
+    pub lag: i32,
 }
 
 /// One query in one frame.
@@ -267,6 +271,7 @@ pub unsafe extern "C" fn pt3_tracker_new(
             threads,
             three_d,
             Decode::Argmax,
+            None,
             out,
         )
     }
@@ -282,6 +287,7 @@ unsafe fn tracker_new(
     threads: u32,
     three_d: c_int,
     decode: Decode,
+    lag: Option<usize>,
     out: *mut *mut Pt3Tracker,
 ) -> Pt3Status {
     guard(|| {
@@ -321,6 +327,7 @@ unsafe fn tracker_new(
         let mut opts = TrackerOptions {
             three_d: three_d != 0,
             decode,
+            lag,
             ..TrackerOptions::default()
         };
         if threads > 0 {
@@ -355,6 +362,7 @@ pub unsafe extern "C" fn pt3_viterbi_defaults(out: *mut Pt3Viterbi) -> Pt3Status
                 sigma: d.sigma,
                 cap: d.cap,
                 temperature: d.temperature,
+                lag: -1,
             }
         };
         Ok(())
@@ -401,6 +409,7 @@ pub unsafe extern "C" fn pt3_tracker_new_viterbi(
             threads,
             three_d,
             Decode::Viterbi(p),
+            usize::try_from(v.lag).ok(),
             out,
         )
     }
@@ -408,7 +417,9 @@ pub unsafe extern "C" fn pt3_tracker_new_viterbi(
 
 /// Decodes every frame pushed so far along the Viterbi path (a tracker from
 /// [`pt3_tracker_new_viterbi`], every query's frame arrived): [`pt3_tracker_points`] then
-/// reads the path's points until the next push. The network does not run again.
+/// reads the path's points until the next push. With a lag, the frames already final keep
+/// their points and the last `lag` frames are decoded as the stream's end allows. The network
+/// does not run again.
 #[no_mangle]
 pub unsafe extern "C" fn pt3_tracker_decode(tracker: *mut Pt3Tracker) -> Pt3Status {
     guard(|| {
@@ -421,7 +432,7 @@ pub unsafe extern "C" fn pt3_tracker_decode(tracker: *mut Pt3Tracker) -> Pt3Stat
                  pt3_tracker_new_viterbi to decode a path",
             ));
         }
-        t.decoded = Some(t.tracker.tracks_decoded(&decode)?);
+        t.decoded = Some(t.tracker.tracks()?);
         Ok(())
     })
 }

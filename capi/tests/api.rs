@@ -244,9 +244,10 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
         .iter()
         .map(|(v, w, h)| image::RgbImage::from_raw(*w, *h, v.clone()).unwrap())
         .collect();
-    let lib = |decode| {
+    let lib_lag = |decode, lag| {
         let opts = TrackerOptions {
             decode,
+            lag,
             threads: 1,
             ..TrackerOptions::default()
         };
@@ -254,6 +255,8 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
         t.push_frames(&imgs).unwrap();
         t.tracks().unwrap()
     };
+    let lib = |decode| lib_lag(decode, None);
+    let lagged = lib_lag(Decode::Viterbi(ViterbiParams::default()), Some(2));
     let (argmax, path) = (
         lib(Decode::Argmax),
         lib(Decode::Viterbi(ViterbiParams::default())),
@@ -267,9 +270,11 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
             sigma: 0.0,
             cap: 0.0,
             temperature: 0.0,
+            lag: 7,
         };
         assert_eq!(pt3_viterbi_defaults(&mut v), PT3_OK);
         assert_eq!(v.k as usize, ViterbiParams::default().k);
+        assert_eq!(v.lag, -1, "offline by default");
         let mut t = null_mut();
         assert_eq!(
             pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &v, &mut t),
@@ -326,6 +331,27 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
             PT3_ERR_NULL
         );
         assert_eq!(pt3_tracker_decode(null_mut()), PT3_ERR_NULL);
+        // Streaming with a lag of 2 frames: the same points as the library's.
+        let mut s = null_mut();
+        let lag2 = Pt3Viterbi { lag: 2, ..v };
+        assert_eq!(
+            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &lag2, &mut s),
+            PT3_OK
+        );
+        for (rgb, _, _) in &frames {
+            assert_eq!(
+                pt3_tracker_push_frame(s, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
+                PT3_OK
+            );
+        }
+        assert_eq!(pt3_tracker_decode(s), PT3_OK, "{}", last());
+        for f in 0..frames.len() {
+            read(s, f, &mut pts);
+            for (i, p) in pts.iter().enumerate() {
+                assert_eq!((p.x, p.y), (lagged.get(i, f).x, lagged.get(i, f).y));
+            }
+        }
+        pt3_tracker_free(s);
         pt3_tracker_free(other);
         pt3_tracker_free(t);
         pt3_model_free(model);

@@ -105,7 +105,9 @@ class Tracker:
     parameters viterbi_k (candidates per frame), viterbi_sigma (motion scale, px at 256 wide),
     viterbi_cap (largest step, px at 256 wide) and viterbi_temperature (None: the defaults of
     `pointst3r track --decode viterbi`). With "viterbi", `push_frame` returns each frame's
-    provisional (argmax) points and `track` / `result` the path.
+    provisional (argmax) points and `track` / `result` the path; viterbi_lag=L streams instead
+    (fixed-lag smoothing, `track --lag L`): frame t's points are final once frame t + L has
+    been pushed (`frame`), memory bounded by L (a `history` longer than L may be given).
     """
 
     def __init__(
@@ -120,6 +122,7 @@ class Tracker:
         viterbi_sigma: Optional[float] = None,
         viterbi_cap: Optional[float] = None,
         viterbi_temperature: Optional[float] = None,
+        viterbi_lag: Optional[int] = None,
     ):
         if precision not in _PRECISIONS:
             raise ValueError(f"precision {precision!r}: give one of {', '.join(_PRECISIONS)}")
@@ -140,6 +143,7 @@ class Tracker:
             viterbi_sigma,
             viterbi_cap,
             viterbi_temperature,
+            viterbi_lag,
         )
 
     @property

@@ -167,7 +167,7 @@ impl Tracker {
     #[new]
     #[pyo3(signature = (model=None, precision=None, threads=None, three_d=false, refine=false,
         decode="argmax", viterbi_k=None, viterbi_sigma=None, viterbi_cap=None,
-        viterbi_temperature=None))]
+        viterbi_temperature=None, viterbi_lag=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -181,6 +181,7 @@ impl Tracker {
         viterbi_sigma: Option<f32>,
         viterbi_cap: Option<f32>,
         viterbi_temperature: Option<f32>,
+        viterbi_lag: Option<usize>,
     ) -> PyResult<Self> {
         let decode = match decode {
             "argmax" => {
@@ -188,6 +189,7 @@ impl Tracker {
                     || viterbi_sigma.is_some()
                     || viterbi_cap.is_some()
                     || viterbi_temperature.is_some()
+                    || viterbi_lag.is_some()
                 {
                     return Err(PyValueError::new_err(
                         "viterbi_* parameters need decode=\"viterbi\"",
@@ -220,6 +222,7 @@ impl Tracker {
             three_d,
             refine,
             decode,
+            lag: viterbi_lag,
             ..TrackerOptions::default()
         };
         if let Some(n) = threads {

@@ -218,6 +218,12 @@ def test_viterbi_decode_equals_the_cli(tmp_path, clip_frames, clip_queries):
         xy, _, _ = v.push_frame(frame)
         np.testing.assert_array_equal(xy, argmax[0][:, t])
     np.testing.assert_array_equal(v.result()[0], tracks)
+    # Streaming with a lag: the CLI's `--lag`.
+    out2 = tmp_path / "cli_lag.npz"
+    run_cli("track", "--threads", "2", "--frames", frames, "--queries", CLIP / "queries.csv",
+            "--decode", "viterbi", "--lag", "2", "--out", out2)
+    lagged = pointst3r.Tracker(threads=2, decode="viterbi", viterbi_lag=2)
+    np.testing.assert_array_equal(lagged.track(video, clip_queries)[0], np.load(out2)["tracks"])
     with pytest.raises(ValueError, match="viterbi"):
         pointst3r.Tracker(decode="viterbi", viterbi_k=0)
     with pytest.raises(ValueError, match="decode"):

@@ -187,6 +187,7 @@ fn eval_model_tracker(a: &EvalArgs, mp: &indicatif::MultiProgress) -> Result<Mod
     let mut opts = TrackerOptions {
         refine: a.refine,
         decode: a.decode.decode()?,
+        lag: a.decode.lag()?,
         // The model's own 3D positions, unless they are lifted from its 2D tracks.
         three_d: a.three_d && a.lift.is_none(),
         ..TrackerOptions::default()

@@ -39,6 +39,11 @@ pub struct DecodeArgs {
     /// Viterbi: cosine units per unit of motion cost.
     #[arg(long, default_value_t = ViterbiParams::default().temperature)]
     pub viterbi_temperature: f32,
+    /// Viterbi, streaming: fixed-lag smoothing, each frame's points final L frames after it
+    /// arrives (0: at once), as a live stream would get them; without it, the offline path
+    /// over the whole video.
+    #[arg(long, value_name = "L")]
+    pub lag: Option<usize>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -48,6 +53,14 @@ pub enum DecodeKind {
 }
 
 impl DecodeArgs {
+    /// `--lag`, refused without `--decode viterbi`.
+    pub fn lag(&self) -> Result<Option<usize>> {
+        if self.lag.is_some() && self.decode != DecodeKind::Viterbi {
+            bail!("--lag is the streaming Viterbi decoder's: add --decode viterbi");
+        }
+        Ok(self.lag)
+    }
+
     pub fn decode(&self) -> Result<Decode> {
         Ok(match self.decode {
             DecodeKind::Argmax => Decode::Argmax,

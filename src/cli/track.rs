@@ -129,6 +129,7 @@ pub fn cmd_track(a: TrackArgs) -> Result<()> {
         three_d: a.three_d,
         refine: a.refine,
         decode: a.decode.decode()?,
+        lag: a.decode.lag()?,
         frames_hint: src.len_hint().unwrap_or(0),
         ..TrackerOptions::default()
     };

@@ -137,71 +137,236 @@ pub fn viterbi_chain(
         return;
     }
     let k = p.k;
-    let inv2s2 = 1.0 / (2.0 * p.sigma * p.sigma);
-    let cap2 = p.cap * p.cap;
-    let step = |a: (f32, f32), b: &Candidate| {
-        let (dx, dy) = ((a.0 - b.x) * scale, (a.1 - b.y) * scale);
-        (dx * dx + dy * dy).min(cap2) * inv2s2
-    };
-    let unary = |c: &Candidate, best: f32| {
-        if c.is_none() {
-            f32::INFINITY
-        } else {
-            (best - c.score) / p.temperature
-        }
-    };
     scratch.cost.clear();
     scratch.cost.resize(n * k, f32::INFINITY);
     scratch.back.clear();
     scratch.back.resize(n * k, 0);
-    let best_of = |f: usize| {
-        cands[f]
-            .iter()
-            .map(|c| c.score)
-            .fold(f32::NEG_INFINITY, f32::max)
-    };
     // Frame 0: from the start point.
-    let b0 = best_of(0);
-    for (j, c) in cands[0][..k].iter().enumerate() {
-        let motion = if visible[0] { step(start, c) } else { 0.0 };
-        scratch.cost[j] = unary(c, b0) + motion;
-    }
+    chain_first(
+        start,
+        cands[0],
+        visible[0],
+        p,
+        scale,
+        &mut scratch.cost[..k],
+    );
     for f in 1..n {
-        let bf = best_of(f);
-        let free = !(visible[f] && visible[f - 1]);
         let (prev, cur) = scratch.cost.split_at_mut(f * k);
-        let prev = &prev[(f - 1) * k..];
-        for (j, c) in cands[f][..k].iter().enumerate() {
-            let u = unary(c, bf);
-            if !u.is_finite() {
-                continue;
-            }
-            let (mut bc, mut bi) = (f32::INFINITY, 0u32);
-            for (i, (&pc, pcand)) in prev.iter().zip(&cands[f - 1][..k]).enumerate() {
-                if !pc.is_finite() {
-                    continue;
-                }
-                let t = if free {
-                    pc
-                } else {
-                    pc + step((pcand.x, pcand.y), c)
-                };
-                // Ties go to the lower index (the better-scored candidate).
-                if t < bc {
-                    bc = t;
-                    bi = i as u32;
-                }
-            }
-            cur[j] = bc + u;
-            scratch.back[f * k + j] = bi;
-        }
+        chain_step(
+            &prev[(f - 1) * k..],
+            cands[f - 1],
+            cands[f],
+            !(visible[f] && visible[f - 1]),
+            p,
+            scale,
+            &mut cur[..k],
+            &mut scratch.back[f * k..(f + 1) * k],
+        );
     }
     // Backtrack from the cheapest end.
-    let last = &scratch.cost[(n - 1) * k..];
-    let mut j = (0..k).fold(0, |b, i| if last[i] < last[b] { i } else { b });
+    let mut j = cheapest(&scratch.cost[(n - 1) * k..]);
     for f in (0..n).rev() {
         out[f] = j;
         j = scratch.back[f * k + j] as usize;
+    }
+}
+
+/// The index of the smallest cost (ties to the lower index).
+fn cheapest(cost: &[f32]) -> usize {
+    (0..cost.len()).fold(0, |b, i| if cost[i] < cost[b] { i } else { b })
+}
+
+fn best_score(cands: &[Candidate]) -> f32 {
+    cands
+        .iter()
+        .map(|c| c.score)
+        .fold(f32::NEG_INFINITY, f32::max)
+}
+
+fn unary(c: &Candidate, best: f32, p: &ViterbiParams) -> f32 {
+    if c.is_none() {
+        f32::INFINITY
+    } else {
+        (best - c.score) / p.temperature
+    }
+}
+
+fn motion(a: (f32, f32), b: &Candidate, p: &ViterbiParams, scale: f32) -> f32 {
+    let (dx, dy) = ((a.0 - b.x) * scale, (a.1 - b.y) * scale);
+    (dx * dx + dy * dy).min(p.cap * p.cap) * (1.0 / (2.0 * p.sigma * p.sigma))
+}
+
+/// The chain's first frame: each candidate's cost from the start point (`cur`: `k` costs).
+fn chain_first(
+    start: (f32, f32),
+    cands: &[Candidate],
+    visible: bool,
+    p: &ViterbiParams,
+    scale: f32,
+    cur: &mut [f32],
+) {
+    let b0 = best_score(cands);
+    for (j, c) in cands[..p.k].iter().enumerate() {
+        let m = if visible {
+            motion(start, c, p, scale)
+        } else {
+            0.0
+        };
+        cur[j] = unary(c, b0, p) + m;
+    }
+}
+
+/// One step of the recurrence: frame f's costs `cur` and back-pointers `back` (`k` each) from
+/// frame f - 1's costs `prev`; `free`: the point is predicted occluded in one of the two
+/// frames (the step costs nothing).
+#[allow(clippy::too_many_arguments)]
+fn chain_step(
+    prev: &[f32],
+    prev_cands: &[Candidate],
+    cands: &[Candidate],
+    free: bool,
+    p: &ViterbiParams,
+    scale: f32,
+    cur: &mut [f32],
+    back: &mut [u32],
+) {
+    let k = p.k;
+    let bf = best_score(cands);
+    for (j, c) in cands[..k].iter().enumerate() {
+        cur[j] = f32::INFINITY;
+        back[j] = 0;
+        let u = unary(c, bf, p);
+        if !u.is_finite() {
+            continue;
+        }
+        let (mut bc, mut bi) = (f32::INFINITY, 0u32);
+        for (i, (&pc, pcand)) in prev[..k].iter().zip(&prev_cands[..k]).enumerate() {
+            if !pc.is_finite() {
+                continue;
+            }
+            let t = if free {
+                pc
+            } else {
+                pc + motion((pcand.x, pcand.y), c, p, scale)
+            };
+            // Ties go to the lower index (the better-scored candidate).
+            if t < bc {
+                bc = t;
+                bi = i as u32;
+            }
+        }
+        cur[j] = bc + u;
+        back[j] = bi;
+    }
+}
+
+/// Fixed-lag smoothing of the forward chains (streaming Viterbi, [`TrackerOptions::lag`]
+/// (super::TrackerOptions::lag)): per query, the costs of the newest two chain frames and
+/// the back-pointers of the newest `lag + 1`, so memory is `n (lag + 3) k` numbers whatever
+/// the stream's length. Frame `c - lag` of a chain is final once chain frame `c` is in: the
+/// pick a backtrack from frame `c`'s cheapest candidate reaches. With `lag` at least the
+/// chain's length this is the offline path exactly (same recurrence, same ties).
+#[derive(Debug)]
+pub struct LagChains {
+    k: usize,
+    lag: usize,
+    cost: Vec<f32>,
+    back: Vec<u32>,
+    /// Per query: chain frames computed so far.
+    len: Vec<usize>,
+}
+
+impl LagChains {
+    /// Chains for `n` queries with `k` candidates per frame.
+    pub fn new(n: usize, k: usize, lag: usize) -> Self {
+        LagChains {
+            k,
+            lag,
+            cost: vec![f32::INFINITY; n * 2 * k],
+            back: vec![0; n * (lag + 1) * k],
+            len: vec![0; n],
+        }
+    }
+
+    /// The lag.
+    pub fn lag(&self) -> usize {
+        self.lag
+    }
+
+    /// Chain frames query `i` has had.
+    pub fn len(&self, i: usize) -> usize {
+        self.len[i]
+    }
+
+    /// Adds query `i`'s next chain frame: its candidates `cands` and visibility `visible`;
+    /// `prev`: the previous chain frame's candidates and visibility (`None` for the first
+    /// frame, reached from `start`). Returns the index of the new chain frame.
+    #[allow(clippy::too_many_arguments)]
+    pub fn push(
+        &mut self,
+        i: usize,
+        start: (f32, f32),
+        prev: Option<(&[Candidate], bool)>,
+        cands: &[Candidate],
+        visible: bool,
+        p: &ViterbiParams,
+        scale: f32,
+    ) -> usize {
+        let (k, ring) = (self.k, self.lag + 1);
+        let c = self.len[i];
+        let costs = &mut self.cost[i * 2 * k..(i + 1) * 2 * k];
+        let (a, b) = costs.split_at_mut(k);
+        let (prev_cost, cur) = if c.is_multiple_of(2) {
+            (&*b, a)
+        } else {
+            (&*a, b)
+        };
+        let back = &mut self.back[(i * ring + c % ring) * k..(i * ring + c % ring + 1) * k];
+        match prev {
+            None => {
+                chain_first(start, cands, visible, p, scale, cur);
+                back.fill(0);
+            }
+            Some((pc, pv)) => {
+                chain_step(prev_cost, pc, cands, !(visible && pv), p, scale, cur, back)
+            }
+        }
+        self.len[i] = c + 1;
+        c
+    }
+
+    /// The pick of query `i`'s chain frame `len - count` (the oldest of the newest `count`),
+    /// by the same backtrack as [`LagChains::backtrack`], without a buffer.
+    pub fn oldest_pick(&self, i: usize, count: usize) -> usize {
+        let (k, ring) = (self.k, self.lag + 1);
+        let len = self.len[i];
+        debug_assert!(count >= 1 && count <= ring && count <= len);
+        let c = len - 1;
+        let mut j = cheapest(&self.cost[(i * 2 + c % 2) * k..(i * 2 + c % 2 + 1) * k]);
+        for f in (len - count + 1..len).rev() {
+            j = self.back[(i * ring + f % ring) * k + j] as usize;
+        }
+        j
+    }
+
+    /// Query `i`'s picks for its newest `count` chain frames (`count <= lag + 1`), by a
+    /// backtrack from the newest frame's cheapest candidate: `out[m]` is the pick of chain
+    /// frame `len - count + m`.
+    pub fn backtrack(&self, i: usize, count: usize, out: &mut [usize]) {
+        let (k, ring) = (self.k, self.lag + 1);
+        let len = self.len[i];
+        debug_assert!(count <= ring && count <= len && out.len() >= count);
+        if count == 0 {
+            return;
+        }
+        let c = len - 1;
+        let cur = &self.cost[(i * 2 + c % 2) * k..(i * 2 + c % 2 + 1) * k];
+        let mut j = cheapest(cur);
+        for m in (0..count).rev() {
+            out[m] = j;
+            let f = len - count + m;
+            j = self.back[(i * ring + f % ring) * k + j] as usize;
+        }
     }
 }
 

@@ -52,7 +52,7 @@ use std::ops::Deref;
 use std::sync::Arc;
 
 pub use self::batch::ModelTracker;
-use self::decode::{viterbi_chain, Candidate, ChainScratch, REFERENCE_WIDTH};
+use self::decode::{viterbi_chain, Candidate, ChainScratch, LagChains, REFERENCE_WIDTH};
 pub use self::decode::{Decode, ViterbiParams};
 pub use self::options::{PixelConvention, TrackerOptions};
 use self::pair::{Group, PairMatcher, Rows};
@@ -84,6 +84,8 @@ pub struct PointTracker {
     cands: Vec<Candidate>,
     sessions: Vec<Session>,
     pm: PairMatcher,
+    /// Fixed-lag state of the forward chains ([`TrackerOptions::lag`]).
+    lag: Option<LagChains>,
     on_pair: Option<Box<dyn FnMut() + Send>>,
 }
 
@@ -109,13 +111,25 @@ impl PointTracker {
         }
         if let Decode::Viterbi(p) = &opts.decode {
             p.validate().map_err(Error::Invalid)?;
-            if opts.history.is_some() {
-                return Err(Error::Invalid(
-                    "the Viterbi decoder is offline: it needs every frame's candidates \
-                     (history None)"
-                        .into(),
-                ));
+            match (opts.lag, opts.history) {
+                (None, Some(_)) => {
+                    return Err(Error::Invalid(
+                        "the offline Viterbi decoder needs every frame's candidates (history \
+                         None); for a bounded history stream with a lag (TrackerOptions::lag)"
+                            .into(),
+                    ))
+                }
+                (Some(l), Some(h)) if h.max(1) <= l => {
+                    return Err(Error::Invalid(format!(
+                        "history {h} keeps too few frames for lag {l}: keep more than the lag"
+                    )))
+                }
+                _ => {}
             }
+        } else if opts.lag.is_some() {
+            return Err(Error::Invalid(
+                "a lag applies to the Viterbi decoder (Decode::Viterbi) only".into(),
+            ));
         }
         let kk = opts.decode.candidates();
         let viterbi = matches!(opts.decode, Decode::Viterbi(_));
@@ -211,6 +225,10 @@ impl PointTracker {
                 Vec::new()
             },
             sessions,
+            lag: match (opts.lag, viterbi) {
+                (Some(l), true) => Some(LagChains::new(n, kk, l)),
+                _ => None,
+            },
             pm,
             on_pair: None,
         })
@@ -357,6 +375,9 @@ impl PointTracker {
             }
         }
         self.run_pairs(&work)?;
+        if self.lag.is_some() {
+            self.advance_lag(first, last);
+        }
         // Once every query frame has arrived, no pair will read another frame's tokens again,
         // nor write into a frame older than the newest.
         if self.groups.iter().all(|g| g.frame < last) {
@@ -368,6 +389,9 @@ impl PointTracker {
                 if last - self.base >= 2 * k {
                     let drop = last - k - self.base;
                     self.points.drain(..drop * self.n);
+                    if self.pm.viterbi {
+                        self.cands.drain(..drop * self.n * self.pm.k);
+                    }
                     self.base += drop;
                 }
             }
@@ -517,7 +541,117 @@ impl PointTracker {
     /// All tracks so far; an error if some query's frame never arrived, or if frames were
     /// dropped ([`TrackerOptions::history`]).
     pub fn tracks(&self) -> Result<Tracks> {
+        if let (Some(lag), Decode::Viterbi(_)) = (&self.lag, &self.opts.decode) {
+            return self.tracks_lagged(lag);
+        }
         self.tracks_decoded(&self.opts.decode)
+    }
+
+    /// [`PointTracker::tracks`] with fixed-lag smoothing: the points as streamed, the frames
+    /// not final yet (the last `lag` of each forward chain) decoded by a backtrack from the
+    /// last frame, as the stream's end allows.
+    fn tracks_lagged(&self, lag: &LagChains) -> Result<Tracks> {
+        if let Some(g) = self.groups.iter().find(|g| g.frame >= self.frames) {
+            return Err(Error::Invalid(format!(
+                "query {} starts at frame {}, but only {} frames were given",
+                g.rows[0], g.frame, self.frames
+            )));
+        }
+        if self.base > 0 {
+            return Err(Error::Invalid(format!(
+                "the points of frames 0..{} were dropped (history {:?}): read frame(t) while \
+                 streaming, or keep every frame (history None)",
+                self.base, self.opts.history
+            )));
+        }
+        let (n, kk) = (self.n, self.pm.k);
+        let mut points = self.points.clone();
+        let mut picks = vec![0usize; lag.lag() + 1];
+        for g in &self.groups {
+            for &i in &g.rows {
+                let len = lag.len(i);
+                let count = len.min(lag.lag());
+                lag.backtrack(i, count, &mut picks);
+                for (m, &j) in picks[..count].iter().enumerate() {
+                    let t = g.frame + 1 + len - count + m;
+                    let c = self.cands[(t * n + i) * kk + j];
+                    let pt = &mut points[t * n + i];
+                    pt.x = c.x;
+                    pt.y = c.y;
+                    pt.score = c.score;
+                    pt.xyz = c.xyz;
+                }
+            }
+        }
+        Ok(Tracks::from_points(n, self.frames, points))
+    }
+
+    /// Fixed-lag smoothing after frames `first..last` were matched: each forward chain takes
+    /// the new frames in order and finalises the frame `lag` behind; queries whose query frame
+    /// is among the new frames get their frames before it from the offline backward chain
+    /// (those frames are all there).
+    fn advance_lag(&mut self, first: usize, last: usize) {
+        let (Some(mut lag), Decode::Viterbi(p)) = (self.lag.take(), self.opts.decode) else {
+            return;
+        };
+        let (n, kk, base) = (self.n, self.pm.k, self.base);
+        let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
+        let l = lag.lag();
+        let at = |t: usize, i: usize| ((t - base) * n + i) * kk;
+        for g in &self.groups {
+            let q = g.frame;
+            if q >= last {
+                continue;
+            }
+            if q >= first && q > base {
+                let ts: Vec<usize> = (base..q).rev().collect();
+                let mut scratch = ChainScratch::default();
+                let mut pick = vec![0usize; ts.len()];
+                for (&i, &start) in g.rows.iter().zip(&g.orig) {
+                    let chain: Vec<&[Candidate]> = ts
+                        .iter()
+                        .map(|&t| &self.cands[at(t, i)..at(t, i) + p.k])
+                        .collect();
+                    let visible: Vec<bool> = ts
+                        .iter()
+                        .map(|&t| self.points[(t - base) * n + i].visible)
+                        .collect();
+                    viterbi_chain(start, &chain, &visible, &p, scale, &mut scratch, &mut pick);
+                    for (&t, &j) in ts.iter().zip(&pick) {
+                        let c = self.cands[at(t, i) + j];
+                        let pt = &mut self.points[(t - base) * n + i];
+                        pt.x = c.x;
+                        pt.y = c.y;
+                        pt.score = c.score;
+                        pt.xyz = c.xyz;
+                    }
+                }
+            }
+            for (&i, &start) in g.rows.iter().zip(&g.orig) {
+                for t in first.max(q + 1)..last {
+                    let prev = (t > q + 1).then(|| {
+                        (
+                            &self.cands[at(t - 1, i)..at(t - 1, i) + kk],
+                            self.points[(t - 1 - base) * n + i].visible,
+                        )
+                    });
+                    let cur = &self.cands[at(t, i)..at(t, i) + kk];
+                    let visible = self.points[(t - base) * n + i].visible;
+                    let c = lag.push(i, start, prev, cur, visible, &p, scale);
+                    if c >= l {
+                        let j = lag.oldest_pick(i, l + 1);
+                        let f = t - l;
+                        let cand = self.cands[at(f, i) + j];
+                        let pt = &mut self.points[(f - base) * n + i];
+                        pt.x = cand.x;
+                        pt.y = cand.y;
+                        pt.score = cand.score;
+                        pt.xyz = cand.xyz;
+                    }
+                }
+            }
+        }
+        self.lag = Some(lag);
     }
 
     /// All tracks so far, decoded with `decode` instead of the tracker's own: the argmax, or

@@ -24,9 +24,15 @@ pub struct TrackerOptions {
     /// How query and track coordinates map to the network's pixels.
     pub convention: PixelConvention,
     /// How the matcher's output becomes tracks: the paper's per-frame argmax, or a path
-    /// through each query's candidates ([`Decode::Viterbi`]: offline, needs `history: None`
-    /// and no 3D yet).
+    /// through each query's candidates ([`Decode::Viterbi`]).
     pub decode: Decode,
+    /// Streaming Viterbi (fixed-lag smoothing; with [`Decode::Viterbi`] only): `Some(L)` makes
+    /// each frame's points final `L` frames after it arrives (`0`: as soon as it arrives; the
+    /// newer frames hold the provisional argmax), with memory bounded by `L` and `k`, so it
+    /// works with a bounded `history` (which must keep more than `L` frames). `None`: the
+    /// offline path, decoded by [`PointTracker::tracks`](super::PointTracker::tracks) over the
+    /// whole video (needs `history: None`).
+    pub lag: Option<usize>,
 }
 
 /// How a point of the original frame maps to the network's input (`W x H` to `W_in x H_in`)
@@ -54,6 +60,7 @@ impl Default for TrackerOptions {
             history: None,
             convention: PixelConvention::Raster,
             decode: Decode::Argmax,
+            lag: None,
         }
     }
 }
