@@ -5,8 +5,11 @@
 //! and for measuring the chosen ones on val at the price of one tracking run.
 //!
 //! ```text
-//! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP ...]
+//! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG] ...]
 //! ```
+//!
+//! A fifth value scores the streaming decoder with that fixed lag (`track --lag`), simulated
+//! over the same candidates frame by frame (`PointTracker::tracks_decoded_lag`).
 //!
 //! Writes `OUT_DIR/decode_<i>.npz` (the predictions, `pointst3r eval --predictions` layout)
 //! and prints one row per decoding: delta_avg, AJ, OA, < 1 / < 2 px, and the dynamic /
@@ -22,7 +25,7 @@ use pointst3r::{Bundle, Decode, Network, PointTracker, Query, TrackerOptions, Vi
 
 struct Multi {
     net: Arc<Network>,
-    decodes: Vec<Decode>,
+    decodes: Vec<(Decode, Option<usize>)>,
     writers: Vec<PredictionWriter>,
     kmax: usize,
 }
@@ -59,7 +62,11 @@ impl Tracker for Multi {
         pt.push_frames(&frames)?;
         let mut first = None;
         for (d, w) in self.decodes.iter().zip(&mut self.writers) {
-            let pred = pt.tracks_decoded(d)?.to_prediction();
+            let pred = match d {
+                (Decode::Viterbi(p), Some(lag)) => pt.tracks_decoded_lag(p, *lag)?,
+                (d, _) => pt.tracks_decoded(d)?,
+            }
+            .to_prediction();
             w.add(video, queries, &pred)?;
             first.get_or_insert(pred);
         }
@@ -85,14 +92,14 @@ fn row(name: &str, m: &Metrics, dynamic: Option<&Metrics>, stat: Option<&Metrics
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 3 {
-        anyhow::bail!("usage: tune_decode DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP ...]");
+        anyhow::bail!("usage: tune_decode DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG] ...]");
     }
     let (dataset, model, out) = (
         PathBuf::from(&args[0]),
         PathBuf::from(&args[1]),
         PathBuf::from(&args[2]),
     );
-    let mut decodes = vec![Decode::Argmax];
+    let mut decodes = vec![(Decode::Argmax, None)];
     let sets: Vec<&str> = if args.len() > 3 {
         args[3..].iter().map(|s| s.as_str()).collect()
     } else {
@@ -104,7 +111,10 @@ fn main() -> anyhow::Result<()> {
             .map(|x| x.trim().parse::<f32>())
             .collect::<Result<_, _>>()
             .map_err(|e| anyhow::anyhow!("{s}: {e}"))?;
-        anyhow::ensure!(v.len() == 4, "{s}: expected K,SIGMA,CAP,TEMP");
+        anyhow::ensure!(
+            v.len() == 4 || v.len() == 5,
+            "{s}: expected K,SIGMA,CAP,TEMP or K,SIGMA,CAP,TEMP,LAG"
+        );
         let p = ViterbiParams {
             k: v[0] as usize,
             sigma: v[1],
@@ -112,9 +122,9 @@ fn main() -> anyhow::Result<()> {
             temperature: v[3],
         };
         p.validate().map_err(anyhow::Error::msg)?;
-        decodes.push(Decode::Viterbi(p));
+        decodes.push((Decode::Viterbi(p), v.get(4).map(|&l| l as usize)));
     }
-    let kmax = decodes.iter().map(|d| d.candidates()).max().unwrap_or(1);
+    let kmax = decodes.iter().map(|d| d.0.candidates()).max().unwrap_or(1);
     std::fs::create_dir_all(&out)?;
     let paths: Vec<PathBuf> = (0..decodes.len())
         .map(|i| out.join(format!("decode_{i}.npz")))
@@ -150,10 +160,14 @@ fn main() -> anyhow::Result<()> {
             &mut |_| {},
         )?;
         let name = match d {
-            Decode::Argmax => "argmax".to_string(),
-            Decode::Viterbi(p) => format!(
-                "viterbi k {} sigma {} cap {} temp {}",
-                p.k, p.sigma, p.cap, p.temperature
+            (Decode::Argmax, _) => "argmax".to_string(),
+            (Decode::Viterbi(p), lag) => format!(
+                "viterbi k {} sigma {} cap {} temp {}{}",
+                p.k,
+                p.sigma,
+                p.cap,
+                p.temperature,
+                lag.map_or(String::new(), |l| format!(", lag {l}"))
             ),
         };
         println!(

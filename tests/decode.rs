@@ -333,3 +333,36 @@ fn lag_needs_viterbi_and_a_long_enough_history() {
     });
     assert!(e.contains("history 4") && e.contains("lag 4"), "{e}");
 }
+
+#[test]
+fn lag_decoded_from_kept_candidates_equals_the_stream() {
+    let net = net();
+    let frames = clip(12);
+    let size = frames[0].dimensions();
+    let opts = TrackerOptions {
+        decode: Decode::Viterbi(ViterbiParams::default()),
+        threads: 2,
+        ..TrackerOptions::default()
+    };
+    let mut offline = PointTracker::new(net.clone(), size, &queries(size), opts).unwrap();
+    offline.push_frames(&frames).unwrap();
+    for lag in [0usize, 3] {
+        let (_, streamed) = lagged(&net, &frames, lag, None);
+        let (a, b) = (
+            streamed.tracks().unwrap(),
+            offline
+                .tracks_decoded_lag(&ViterbiParams::default(), lag)
+                .unwrap(),
+        );
+        for i in 0..a.num_queries() {
+            for f in 0..a.num_frames() {
+                let (p, q) = (a.get(i, f), b.get(i, f));
+                assert_eq!(
+                    (p.x.to_bits(), p.y.to_bits(), p.score.to_bits()),
+                    (q.x.to_bits(), q.y.to_bits(), q.score.to_bits()),
+                    "lag {lag} query {i} frame {f}"
+                );
+            }
+        }
+    }
+}

@@ -564,94 +564,91 @@ impl PointTracker {
                 self.base, self.opts.history
             )));
         }
-        let (n, kk) = (self.n, self.pm.k);
         let mut points = self.points.clone();
-        let mut picks = vec![0usize; lag.lag() + 1];
-        for g in &self.groups {
-            for &i in &g.rows {
-                let len = lag.len(i);
-                let count = len.min(lag.lag());
-                lag.backtrack(i, count, &mut picks);
-                for (m, &j) in picks[..count].iter().enumerate() {
-                    let t = g.frame + 1 + len - count + m;
-                    let c = self.cands[(t * n + i) * kk + j];
-                    let pt = &mut points[t * n + i];
-                    pt.x = c.x;
-                    pt.y = c.y;
-                    pt.score = c.score;
-                    pt.xyz = c.xyz;
-                }
-            }
-        }
-        Ok(Tracks::from_points(n, self.frames, points))
+        let layout = Layout {
+            n: self.n,
+            stride: self.pm.k,
+            base: 0,
+        };
+        lag_tail(lag, &self.groups, &self.cands, &mut points, layout);
+        Ok(Tracks::from_points(self.n, self.frames, points))
     }
 
-    /// Fixed-lag smoothing after frames `first..last` were matched: each forward chain takes
-    /// the new frames in order and finalises the frame `lag` behind; queries whose query frame
-    /// is among the new frames get their frames before it from the offline backward chain
-    /// (those frames are all there).
+    /// Fixed-lag smoothing after frames `first..last` were matched ([`lag_frames`]).
     fn advance_lag(&mut self, first: usize, last: usize) {
         let (Some(mut lag), Decode::Viterbi(p)) = (self.lag.take(), self.opts.decode) else {
             return;
         };
-        let (n, kk, base) = (self.n, self.pm.k, self.base);
         let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
-        let l = lag.lag();
-        let at = |t: usize, i: usize| ((t - base) * n + i) * kk;
+        lag_frames(
+            &mut lag,
+            &self.groups,
+            &self.cands,
+            &mut self.points,
+            Layout {
+                n: self.n,
+                stride: self.pm.k,
+                base: self.base,
+            },
+            (first, last),
+            &p,
+            scale,
+        );
+        self.lag = Some(lag);
+    }
+
+    /// The tracks a stream decoded with `p` and fixed lag `lag` would end with (as
+    /// [`TrackerOptions::lag`] gives them), from the candidates this tracker kept: the
+    /// network does not run again (the tracker keeps every frame and at least `p.k`
+    /// candidates, as for [`PointTracker::tracks_decoded`]).
+    pub fn tracks_decoded_lag(&self, p: &ViterbiParams, lag: usize) -> Result<Tracks> {
+        p.validate().map_err(Error::Invalid)?;
+        if !self.pm.viterbi || p.k > self.pm.k {
+            return Err(Error::Invalid(format!(
+                "Viterbi decoding with {} candidates needs a tracker set up to keep at least \
+                 that many (Decode::Viterbi, k >= {}); this one keeps {}",
+                p.k,
+                p.k,
+                if self.pm.viterbi { self.pm.k } else { 0 }
+            )));
+        }
+        // Checks that every query frame arrived and nothing was dropped.
+        self.tracks_decoded(&Decode::Argmax)?;
+        let layout = Layout {
+            n: self.n,
+            stride: self.pm.k,
+            base: 0,
+        };
+        // Provisional points: each frame's best candidate (the argmax), as a stream has them
+        // before smoothing (whatever this tracker's own decoding wrote).
+        let mut points = self.points.clone();
         for g in &self.groups {
-            let q = g.frame;
-            if q >= last {
-                continue;
-            }
-            if q >= first && q > base {
-                let ts: Vec<usize> = (base..q).rev().collect();
-                let mut scratch = ChainScratch::default();
-                let mut pick = vec![0usize; ts.len()];
-                for (&i, &start) in g.rows.iter().zip(&g.orig) {
-                    let chain: Vec<&[Candidate]> = ts
-                        .iter()
-                        .map(|&t| &self.cands[at(t, i)..at(t, i) + p.k])
-                        .collect();
-                    let visible: Vec<bool> = ts
-                        .iter()
-                        .map(|&t| self.points[(t - base) * n + i].visible)
-                        .collect();
-                    viterbi_chain(start, &chain, &visible, &p, scale, &mut scratch, &mut pick);
-                    for (&t, &j) in ts.iter().zip(&pick) {
-                        let c = self.cands[at(t, i) + j];
-                        let pt = &mut self.points[(t - base) * n + i];
-                        pt.x = c.x;
-                        pt.y = c.y;
-                        pt.score = c.score;
-                        pt.xyz = c.xyz;
-                    }
-                }
-            }
-            for (&i, &start) in g.rows.iter().zip(&g.orig) {
-                for t in first.max(q + 1)..last {
-                    let prev = (t > q + 1).then(|| {
-                        (
-                            &self.cands[at(t - 1, i)..at(t - 1, i) + kk],
-                            self.points[(t - 1 - base) * n + i].visible,
-                        )
-                    });
-                    let cur = &self.cands[at(t, i)..at(t, i) + kk];
-                    let visible = self.points[(t - base) * n + i].visible;
-                    let c = lag.push(i, start, prev, cur, visible, &p, scale);
-                    if c >= l {
-                        let j = lag.oldest_pick(i, l + 1);
-                        let f = t - l;
-                        let cand = self.cands[at(f, i) + j];
-                        let pt = &mut self.points[(f - base) * n + i];
-                        pt.x = cand.x;
-                        pt.y = cand.y;
-                        pt.score = cand.score;
-                        pt.xyz = cand.xyz;
+            for &i in &g.rows {
+                for t in (0..self.frames).filter(|&t| t != g.frame) {
+                    let c = &self.cands[layout.cands(t, i)];
+                    if !c.is_none() {
+                        set_pick(&mut points[layout.point(t, i)], c);
                     }
                 }
             }
         }
-        self.lag = Some(lag);
+        let mut chains = LagChains::new(self.n, p.k, lag);
+        let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
+        // Frames arrive one at a time, as a stream's.
+        for t in 0..self.frames {
+            lag_frames(
+                &mut chains,
+                &self.groups,
+                &self.cands,
+                &mut points,
+                layout,
+                (t, t + 1),
+                p,
+                scale,
+            );
+        }
+        lag_tail(&chains, &self.groups, &self.cands, &mut points, layout);
+        Ok(Tracks::from_points(self.n, self.frames, points))
     }
 
     /// All tracks so far, decoded with `decode` instead of the tracker's own: the argmax, or
@@ -725,6 +722,115 @@ impl PointTracker {
                         pt.xyz = c.xyz;
                     }
                 }
+            }
+        }
+    }
+}
+
+/// Where a query's points and candidates lie in the track buffers: `n` queries, `stride`
+/// candidates kept per query and frame, frames from `base` on.
+#[derive(Clone, Copy)]
+struct Layout {
+    n: usize,
+    stride: usize,
+    base: usize,
+}
+
+impl Layout {
+    fn point(&self, t: usize, i: usize) -> usize {
+        (t - self.base) * self.n + i
+    }
+
+    fn cands(&self, t: usize, i: usize) -> usize {
+        self.point(t, i) * self.stride
+    }
+}
+
+fn set_pick(pt: &mut TrackPoint, c: &Candidate) {
+    pt.x = c.x;
+    pt.y = c.y;
+    pt.score = c.score;
+    pt.xyz = c.xyz;
+}
+
+/// Fixed-lag smoothing after frames `first..last` were matched: each forward chain takes the
+/// new frames in order and finalises the frame `lag` behind; queries whose query frame is
+/// among the new frames get their frames before it from the offline backward chain (those
+/// frames are all there).
+#[allow(clippy::too_many_arguments)]
+fn lag_frames(
+    lag: &mut LagChains,
+    groups: &[Group],
+    cands: &[Candidate],
+    points: &mut [TrackPoint],
+    at: Layout,
+    (first, last): (usize, usize),
+    p: &ViterbiParams,
+    scale: f32,
+) {
+    let l = lag.lag();
+    let k = p.k;
+    for g in groups {
+        let q = g.frame;
+        if q >= last {
+            continue;
+        }
+        if q >= first && q > at.base {
+            let ts: Vec<usize> = (at.base..q).rev().collect();
+            let mut scratch = ChainScratch::default();
+            let mut pick = vec![0usize; ts.len()];
+            for (&i, &start) in g.rows.iter().zip(&g.orig) {
+                let chain: Vec<&[Candidate]> = ts
+                    .iter()
+                    .map(|&t| &cands[at.cands(t, i)..at.cands(t, i) + k])
+                    .collect();
+                let visible: Vec<bool> =
+                    ts.iter().map(|&t| points[at.point(t, i)].visible).collect();
+                viterbi_chain(start, &chain, &visible, p, scale, &mut scratch, &mut pick);
+                for (&t, &j) in ts.iter().zip(&pick) {
+                    set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
+                }
+            }
+        }
+        for (&i, &start) in g.rows.iter().zip(&g.orig) {
+            for t in first.max(q + 1)..last {
+                let prev = (t > q + 1).then(|| {
+                    (
+                        &cands[at.cands(t - 1, i)..at.cands(t - 1, i) + k],
+                        points[at.point(t - 1, i)].visible,
+                    )
+                });
+                let cur = &cands[at.cands(t, i)..at.cands(t, i) + k];
+                let visible = points[at.point(t, i)].visible;
+                let c = lag.push(i, start, prev, cur, visible, p, scale);
+                if c >= l {
+                    let j = lag.oldest_pick(i, l + 1);
+                    let f = t - l;
+                    set_pick(&mut points[at.point(f, i)], &cands[at.cands(f, i) + j]);
+                }
+            }
+        }
+    }
+}
+
+/// The end of a stream: each forward chain's frames not final yet (its last `lag`) from a
+/// backtrack from its last frame.
+fn lag_tail(
+    lag: &LagChains,
+    groups: &[Group],
+    cands: &[Candidate],
+    points: &mut [TrackPoint],
+    at: Layout,
+) {
+    let mut picks = vec![0usize; lag.lag() + 1];
+    for g in groups {
+        for &i in &g.rows {
+            let len = lag.len(i);
+            let count = len.min(lag.lag());
+            lag.backtrack(i, count, &mut picks);
+            for (m, &j) in picks[..count].iter().enumerate() {
+                let t = g.frame + 1 + len - count + m;
+                set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
             }
         }
     }
