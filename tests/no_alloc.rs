@@ -123,3 +123,41 @@ fn matching_allocates_nothing(decode: Decode) {
     let (enc, _) = allocations(|| net.encode_in(&mut session, &frames[0]).unwrap());
     eprintln!("tract allocations per run: decoder {dec}, encoder (with preprocessing) {enc}");
 }
+
+/// The streaming Viterbi decoder's per-frame step (fixed-lag smoothing): one recurrence step
+/// and the backtrack that finalises the frame `lag` behind allocate nothing.
+#[test]
+fn fixed_lag_step_allocates_nothing() {
+    use pointst3r::tracker::decode::{Candidate, LagChains};
+    let p = ViterbiParams::default();
+    let (n, lag) = (5usize, 8usize);
+    let cands: Vec<Vec<Candidate>> = (0..40)
+        .map(|f| {
+            (0..p.k)
+                .map(|j| Candidate {
+                    x: (f * 3 + j * 7) as f32 % 97.0,
+                    y: (f * 5 + j * 11) as f32 % 89.0,
+                    score: 1.0 - j as f32 * 0.01,
+                    xyz: [f32::NAN; 3],
+                })
+                .collect()
+        })
+        .collect();
+    let mut chains = LagChains::new(n, p.k, lag);
+    for f in 0..cands.len() {
+        let (count, picks) = allocations(|| {
+            let mut s = 0;
+            for i in 0..n {
+                let prev = (f > 0).then(|| (cands[f - 1].as_slice(), f % 7 != 1));
+                let c = chains.push(i, (10.0, 10.0), prev, &cands[f], f % 7 != 0, &p, 1.0);
+                if c >= lag {
+                    s += chains.oldest_pick(i, lag + 1);
+                }
+            }
+            s
+        });
+        assert_eq!(count, 0, "frame {f}: {count} heap allocations");
+        assert!(picks < n * p.k);
+    }
+    assert_eq!(chains.len(0), cands.len());
+}
