@@ -358,7 +358,8 @@ impl Tracker {
     }
 
     /// Streaming: every frame's points so far ([N, T, ...]; NaN / not visible where a query's
-    /// frame has not arrived).
+    /// frame has not arrived); with the Viterbi decoder, decoded once every query frame has
+    /// arrived.
     fn result(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
         let guard = self.stream.lock().map_err(|_| poisoned())?;
         let stream = guard
@@ -372,12 +373,22 @@ impl Tracker {
                 tr.first_kept_frame(),
                 stream.history.unwrap_or(0)
             ))),
-            Some(tr) => Arrays::new(
-                tr.num_queries(),
-                tr.num_frames(),
-                |i, t| tr.frame(t).expect("no frame dropped")[i],
-                three_d,
-            )
+            // Decoded (the Viterbi path, or with a lag the stream's end) once every query's
+            // frame has arrived; before that the points as they stand.
+            Some(tr) => match tr.tracks() {
+                Ok(tracks) => Arrays::new(
+                    tr.num_queries(),
+                    tr.num_frames(),
+                    |i, t| tracks.get(i, t),
+                    three_d,
+                ),
+                Err(_) => Arrays::new(
+                    tr.num_queries(),
+                    tr.num_frames(),
+                    |i, t| tr.frame(t).expect("no frame dropped")[i],
+                    three_d,
+                ),
+            }
             .into_py(py, false),
             None => Arrays::new(stream.queries.len(), 0, |_, _| TrackPoint::PENDING, three_d)
                 .into_py(py, false),
