@@ -547,10 +547,8 @@ impl PointTracker {
         self.tracks_decoded(&self.opts.decode)
     }
 
-    /// [`PointTracker::tracks`] with fixed-lag smoothing: the points as streamed, the frames
-    /// not final yet (the last `lag` of each forward chain) decoded by a backtrack from the
-    /// last frame, as the stream's end allows.
-    fn tracks_lagged(&self, lag: &LagChains) -> Result<Tracks> {
+    /// Every query's frame has arrived and no frame's points were dropped.
+    fn check_complete(&self) -> Result<()> {
         if let Some(g) = self.groups.iter().find(|g| g.frame >= self.frames) {
             return Err(Error::Invalid(format!(
                 "query {} starts at frame {}, but only {} frames were given",
@@ -564,6 +562,28 @@ impl PointTracker {
                 self.base, self.opts.history
             )));
         }
+        Ok(())
+    }
+
+    /// The tracker keeps at least `p.k` candidates per query and frame.
+    fn check_candidates(&self, p: &ViterbiParams) -> Result<()> {
+        if !self.pm.viterbi || p.k > self.pm.k {
+            return Err(Error::Invalid(format!(
+                "Viterbi decoding with {} candidates needs a tracker set up to keep at least \
+                 that many (Decode::Viterbi, k >= {}); this one keeps {}",
+                p.k,
+                p.k,
+                if self.pm.viterbi { self.pm.k } else { 0 }
+            )));
+        }
+        Ok(())
+    }
+
+    /// [`PointTracker::tracks`] with fixed-lag smoothing: the points as streamed, the frames
+    /// not final yet (the last `lag` of each forward chain) decoded by a backtrack from the
+    /// last frame, as the stream's end allows.
+    fn tracks_lagged(&self, lag: &LagChains) -> Result<Tracks> {
+        self.check_complete()?;
         let mut points = self.points.clone();
         let layout = Layout {
             n: self.n,
@@ -603,17 +623,8 @@ impl PointTracker {
     /// candidates, as for [`PointTracker::tracks_decoded`]).
     pub fn tracks_decoded_lag(&self, p: &ViterbiParams, lag: usize) -> Result<Tracks> {
         p.validate().map_err(Error::Invalid)?;
-        if !self.pm.viterbi || p.k > self.pm.k {
-            return Err(Error::Invalid(format!(
-                "Viterbi decoding with {} candidates needs a tracker set up to keep at least \
-                 that many (Decode::Viterbi, k >= {}); this one keeps {}",
-                p.k,
-                p.k,
-                if self.pm.viterbi { self.pm.k } else { 0 }
-            )));
-        }
-        // Checks that every query frame arrived and nothing was dropped.
-        self.tracks_decoded(&Decode::Argmax)?;
+        self.check_candidates(p)?;
+        self.check_complete()?;
         let layout = Layout {
             n: self.n,
             stride: self.pm.k,
@@ -655,31 +666,11 @@ impl PointTracker {
     /// the Viterbi decoder with other parameters (the tracker must keep candidates, set up with
     /// [`Decode::Viterbi`], and at least as many per frame). The network does not run again.
     pub fn tracks_decoded(&self, decode: &Decode) -> Result<Tracks> {
-        if let Some(g) = self.groups.iter().find(|g| g.frame >= self.frames) {
-            return Err(Error::Invalid(format!(
-                "query {} starts at frame {}, but only {} frames were given",
-                g.rows[0], g.frame, self.frames
-            )));
-        }
-        if self.base > 0 {
-            return Err(Error::Invalid(format!(
-                "the points of frames 0..{} were dropped (history {:?}): read frame(t) while \
-                 streaming, or keep every frame (history None)",
-                self.base, self.opts.history
-            )));
-        }
+        self.check_complete()?;
         let mut points = self.points.clone();
         if let Decode::Viterbi(p) = decode {
             p.validate().map_err(Error::Invalid)?;
-            if !self.pm.viterbi || p.k > self.pm.k {
-                return Err(Error::Invalid(format!(
-                    "Viterbi decoding with {} candidates needs a tracker set up to keep at least \
-                     that many (Decode::Viterbi, k >= {}); this one keeps {}",
-                    p.k,
-                    p.k,
-                    if self.pm.viterbi { self.pm.k } else { 0 }
-                )));
-            }
+            self.check_candidates(p)?;
             self.decode_viterbi(p, &mut points);
         }
         Ok(Tracks::from_points(self.n, self.frames, points))
