@@ -32,6 +32,8 @@
 //!   depth-adaptive thresholds for d in 1, 2, 4, 8, 16 pixels at the 256-pixel evaluation
 //!   resolution; keys `average_jaccard` (3D-AJ), `average_pts_within_thresh` (APD),
 //!   `occlusion_accuracy`.
+//! * The dynamic / static splits score their queries with the whole video's scale factor (for
+//!   the video-level scalings), so they measure the same 3D tracks as the whole.
 //! * **pointst3r** (the paper's 3D table, St4RTrack's protocol): global median scaling (one
 //!   factor per video over the entries visible in both, as tapnet's `median`) and the fixed
 //!   thresholds 0.1 / 0.3 / 0.5 / 1.0 m; APD is the headline. The paper does not say which
@@ -58,7 +60,8 @@ use super::Prediction;
 use crate::data::{PointsFrame, Video};
 use crate::error::{Error, Result};
 use crate::metrics::tapvid3d::{
-    eval_intrinsics, tapvid3d_metrics_with_depth, Scaling, Thresholds3d, ST4RTRACK_THRESHOLDS,
+    eval_intrinsics, tapvid3d_metrics_with_depth, video_scale, Scaling, Thresholds3d,
+    ST4RTRACK_THRESHOLDS,
 };
 use crate::metrics::{self, Metrics, QueryMode, QuerySet, EVAL_RESOLUTION};
 use crate::runtime::Network;
@@ -527,12 +530,30 @@ pub fn score(
     );
     let (pxyz, pocc) = (sel3(xyz), selb(occluded));
     let qp = sel2(queries.query_points.view());
-    let run = |scaling, thresholds: &Thresholds3d| {
+    // A subset of the queries is scored with the whole video's scale (a subset's own median
+    // would move with which points it holds: far background points under a 2 % scale error
+    // are 0.2 m off), so the splits score the same 3D tracks as the whole.
+    let run = |scaling: Scaling, thresholds: &Thresholds3d| -> Result<Metrics> {
+        let whole = match rows {
+            Some(_) => video_scale(
+                truth.occluded.view(),
+                truth.xyz.view(),
+                occluded,
+                xyz,
+                scaling,
+                Some(queries.query_points.view()),
+            )?,
+            None => None,
+        };
+        let (pred, scaling) = match whole {
+            Some(s) => (pxyz.mapv(|v| (f64::from(v) * s) as f32), Scaling::None),
+            None => (pxyz.clone(), scaling),
+        };
         tapvid3d_metrics_with_depth(
             gocc.view(),
             gt.view(),
             pocc.view(),
-            pxyz.view(),
+            pred.view(),
             truth.intrinsics,
             scaling,
             Some(qp.view()),
@@ -924,5 +945,48 @@ mod tests {
         )
         .unwrap();
         assert_eq!(s1.pointst3r.get("pts_within_0.5m"), Some(3.0 / 4.0));
+    }
+
+    #[test]
+    fn splits_use_the_whole_videos_scale() {
+        // Track 0 predicted at half its depth 2, track 1 at a quarter of its depth 4: the
+        // video's median scale is 3 / 1 = 3, so track 0 lands 1 m off (its own median would
+        // have made it exact) and track 1 1 m off the other way.
+        let gt = Array3::from_shape_fn((2, 2, 3), |(i, _, k)| [0.0, 0.0, [2.0, 4.0][i]][k]);
+        let pred = Array3::from_shape_fn((2, 2, 3), |(_, _, k)| [0.0, 0.0, 1.0][k]);
+        let truth = Truth3d {
+            xyz: gt,
+            depth: Array2::from_shape_fn((2, 2), |(i, _)| [2.0, 4.0][i]),
+            occluded: Array2::from_elem((2, 2), false),
+            intrinsics: [100.0, 100.0, 0.0, 0.0],
+            camera: Camera::Extrinsics,
+        };
+        let qs = QuerySet {
+            track: vec![0, 1],
+            query_points: Array2::zeros((2, 3)),
+        };
+        let occ = Array2::from_elem((2, 2), false);
+        let part = score(
+            &truth,
+            &qs,
+            pred.view(),
+            occ.view(),
+            Scaling::Median,
+            Some(&[0]),
+        )
+        .unwrap();
+        assert_eq!(part.pointst3r.get("pts_within_1m"), Some(0.0));
+        assert_eq!(part.pointst3r.get("average_pts_within_thresh"), Some(0.0));
+        // Per-track scaling is the same either way: exact.
+        let per = score(
+            &truth,
+            &qs,
+            pred.view(),
+            occ.view(),
+            Scaling::PerTrajectory,
+            Some(&[0]),
+        )
+        .unwrap();
+        assert_eq!(per.tapnet.get("average_pts_within_thresh"), Some(1.0));
     }
 }

@@ -220,78 +220,14 @@ pub fn tapvid3d_metrics_with_depth(
         ]
     };
 
-    // Query frames, for the scalings that need them.
-    let query_frames = || -> Result<Vec<usize>> {
-        let q = query_points.ok_or_else(|| {
-            Error::Invalid(format!(
-                "{WHAT}: scaling {scaling:?} needs the query points, none were given"
-            ))
-        })?;
-        if q.shape() != [n, 3] {
-            return Err(Error::Invalid(format!(
-                "{WHAT}: `query_points` has shape {:?}, expected [{n}, 3]",
-                q.shape()
-            )));
-        }
-        (0..n)
-            .map(|i| query_frame(q[[i, 0]], num_frames, WHAT, i))
-            .collect()
-    };
-
-    // Norms with the entries occluded in either set to NaN (float64), row-major [n, T].
-    let masked_norms = || {
-        let mut g = Vec::with_capacity(n * num_frames);
-        let mut p = Vec::with_capacity(n * num_frames);
-        for i in 0..n {
-            for t in 0..num_frames {
-                if gt_occluded[[i, t]] || pred_occluded[[i, t]] {
-                    g.push(f64::NAN);
-                    p.push(f64::NAN);
-                } else {
-                    g.push(f64::from(norm32(gt(i, t))));
-                    p.push(f64::from(norm32(pred(i, t))));
-                }
-            }
-        }
-        (g, p)
-    };
-
-    let scale = match scaling {
-        Scaling::Median => {
-            let (g, p) = masked_norms();
-            Scale::Video(nanmedian(&g) / nanmedian(&p))
-        }
-        Scaling::Mean => {
-            let (g, p) = masked_norms();
-            Scale::Video(nanmean(&g) / nanmean(&p))
-        }
-        Scaling::MedianOnQueries => {
-            let q = query_frames()?;
-            let (g, p) = masked_norms();
-            let gq: Vec<f64> = (0..n).map(|i| g[i * num_frames + q[i]]).collect();
-            let pq: Vec<f64> = (0..n).map(|i| p[i * num_frames + q[i]]).collect();
-            Scale::Video(nanmedian(&gq) / nanmedian(&pq))
-        }
-        Scaling::None => Scale::Entry(vec![1.0; n * num_frames]),
-        Scaling::PerTrajectory => {
-            let q = query_frames()?;
-            let mut f = Vec::with_capacity(n * num_frames);
-            for (i, &qi) in q.iter().enumerate() {
-                let s = floor_eps(gt(i, qi)[2]) / floor_eps(pred(i, qi)[2]);
-                f.extend(std::iter::repeat_n(s, num_frames));
-            }
-            Scale::Entry(f)
-        }
-        Scaling::Reproduce2d => {
-            let mut f = Vec::with_capacity(n * num_frames);
-            for i in 0..n {
-                for t in 0..num_frames {
-                    f.push(gt(i, t)[2] / pred(i, t)[2]);
-                }
-            }
-            Scale::Entry(f)
-        }
-    };
+    let scale = scale_of(
+        gt_occluded,
+        gt_tracks,
+        pred_occluded,
+        pred_tracks,
+        scaling,
+        query_points,
+    )?;
 
     // Squared distance of the scaled prediction, as f64 for the comparison.
     let dist_sq = |i: usize, t: usize| -> f64 {
@@ -395,6 +331,139 @@ pub fn tapvid3d_metrics_with_depth(
     m.insert("average_jaccard", numpy_mean(&jaccard));
     m.insert("average_pts_within_thresh", numpy_mean(&within));
     Ok(m)
+}
+
+/// The factor tapnet's video-level scalings (`median`, `mean`, `median_on_queries`) multiply
+/// the prediction by, as [`tapvid3d_metrics`] computes it (float64); `None` for the scalings
+/// that scale per track or per entry. Shapes as [`tapvid3d_metrics`]. For scoring a subset of
+/// a video's tracks with the whole video's scale.
+pub fn video_scale(
+    gt_occluded: ArrayView2<bool>,
+    gt_tracks: ArrayView3<f32>,
+    pred_occluded: ArrayView2<bool>,
+    pred_tracks: ArrayView3<f32>,
+    scaling: Scaling,
+    query_points: Option<ArrayView2<f32>>,
+) -> Result<Option<f64>> {
+    const WHAT: &str = "video_scale";
+    let (n, num_frames) = gt_occluded.dim();
+    check3(WHAT, "gt_tracks", &gt_tracks, n, num_frames, 3)?;
+    check2(WHAT, "pred_occluded", &pred_occluded, n, num_frames)?;
+    check3(WHAT, "pred_tracks", &pred_tracks, n, num_frames, 3)?;
+    Ok(
+        match scale_of(
+            gt_occluded,
+            gt_tracks,
+            pred_occluded,
+            pred_tracks,
+            scaling,
+            query_points,
+        )? {
+            Scale::Video(s) => Some(s),
+            Scale::Entry(_) => None,
+        },
+    )
+}
+
+/// The scaling of the prediction (shapes checked by the caller).
+fn scale_of(
+    gt_occluded: ArrayView2<bool>,
+    gt_tracks: ArrayView3<f32>,
+    pred_occluded: ArrayView2<bool>,
+    pred_tracks: ArrayView3<f32>,
+    scaling: Scaling,
+    query_points: Option<ArrayView2<f32>>,
+) -> Result<Scale> {
+    const WHAT: &str = "tapvid3d_metrics";
+    let (n, num_frames) = gt_occluded.dim();
+    let gt = |i: usize, t: usize| {
+        [
+            gt_tracks[[i, t, 0]],
+            gt_tracks[[i, t, 1]],
+            gt_tracks[[i, t, 2]],
+        ]
+    };
+    let pred = |i: usize, t: usize| {
+        [
+            pred_tracks[[i, t, 0]],
+            pred_tracks[[i, t, 1]],
+            pred_tracks[[i, t, 2]],
+        ]
+    };
+
+    // Query frames, for the scalings that need them.
+    let query_frames = || -> Result<Vec<usize>> {
+        let q = query_points.ok_or_else(|| {
+            Error::Invalid(format!(
+                "{WHAT}: scaling {scaling:?} needs the query points, none were given"
+            ))
+        })?;
+        if q.shape() != [n, 3] {
+            return Err(Error::Invalid(format!(
+                "{WHAT}: `query_points` has shape {:?}, expected [{n}, 3]",
+                q.shape()
+            )));
+        }
+        (0..n)
+            .map(|i| query_frame(q[[i, 0]], num_frames, WHAT, i))
+            .collect()
+    };
+
+    // Norms with the entries occluded in either set to NaN (float64), row-major [n, T].
+    let masked_norms = || {
+        let mut g = Vec::with_capacity(n * num_frames);
+        let mut p = Vec::with_capacity(n * num_frames);
+        for i in 0..n {
+            for t in 0..num_frames {
+                if gt_occluded[[i, t]] || pred_occluded[[i, t]] {
+                    g.push(f64::NAN);
+                    p.push(f64::NAN);
+                } else {
+                    g.push(f64::from(norm32(gt(i, t))));
+                    p.push(f64::from(norm32(pred(i, t))));
+                }
+            }
+        }
+        (g, p)
+    };
+
+    let scale = match scaling {
+        Scaling::Median => {
+            let (g, p) = masked_norms();
+            Scale::Video(nanmedian(&g) / nanmedian(&p))
+        }
+        Scaling::Mean => {
+            let (g, p) = masked_norms();
+            Scale::Video(nanmean(&g) / nanmean(&p))
+        }
+        Scaling::MedianOnQueries => {
+            let q = query_frames()?;
+            let (g, p) = masked_norms();
+            let gq: Vec<f64> = (0..n).map(|i| g[i * num_frames + q[i]]).collect();
+            let pq: Vec<f64> = (0..n).map(|i| p[i * num_frames + q[i]]).collect();
+            Scale::Video(nanmedian(&gq) / nanmedian(&pq))
+        }
+        Scaling::None => Scale::Entry(vec![1.0; n * num_frames]),
+        Scaling::PerTrajectory => {
+            let q = query_frames()?;
+            let mut f = Vec::with_capacity(n * num_frames);
+            for (i, &qi) in q.iter().enumerate() {
+                let s = floor_eps(gt(i, qi)[2]) / floor_eps(pred(i, qi)[2]);
+                f.extend(std::iter::repeat_n(s, num_frames));
+            }
+            Scale::Entry(f)
+        }
+        Scaling::Reproduce2d => {
+            let mut f = Vec::with_capacity(n * num_frames);
+            for i in 0..n {
+                for t in 0..num_frames {
+                    f.push(gt(i, t)[2] / pred(i, t)[2]);
+                }
+            }
+            Scale::Entry(f)
+        }
+    };
+    Ok(scale)
 }
 
 #[cfg(test)]
