@@ -24,7 +24,7 @@ pub struct DecodeArgs {
     /// `argmax`: each target frame's cosine argmax on its own (the paper's tracker).
     /// `viterbi`: a path through each query's best local maxima along the video, outward from
     /// its query frame, with a motion cost and the visibility head as the occluded state
-    /// (offline; README "Decoding").
+    /// (offline unless --lag; README "Decoding").
     #[arg(long, value_enum, default_value = "argmax")]
     pub decode: DecodeKind,
     /// Viterbi: candidates (local maxima of the cosine map) per query and frame.

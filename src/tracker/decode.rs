@@ -14,7 +14,9 @@
 //!   point is predicted occluded costs nothing, so a point that disappears can be re-found
 //!   anywhere after the occlusion, and an occluded frame keeps its own best candidate.
 //!
-//! The path minimises the summed cost exactly (Viterbi: `O(frames k^2)` per query).
+//! The path minimises the summed cost exactly (Viterbi: `O(frames k^2)` per query). Offline
+//! ([`viterbi_chain`] over the whole video) or streaming ([`LagChains`]: fixed-lag smoothing,
+//! the same recurrence run frame by frame, each frame final a fixed number of frames later).
 
 /// Frame width the motion scale (`sigma`, `cap`) is given at.
 pub const REFERENCE_WIDTH: f32 = 256.0;
@@ -260,8 +262,9 @@ fn chain_step(
     }
 }
 
-/// Fixed-lag smoothing of the forward chains (streaming Viterbi, [`TrackerOptions::lag`]
-/// (super::TrackerOptions::lag)): per query, the costs of the newest two chain frames and
+/// Fixed-lag smoothing of the forward chains (streaming Viterbi,
+/// [`TrackerOptions::lag`](super::TrackerOptions::lag)): per query, the costs of the newest
+/// two chain frames and
 /// the back-pointers of the newest `lag + 1`, so memory is `n (lag + 3) k` numbers whatever
 /// the stream's length. Frame `c - lag` of a chain is final once chain frame `c` is in: the
 /// pick a backtrack from frame `c`'s cheapest candidate reaches. With `lag` at least the

@@ -18,7 +18,9 @@
 //! frame: every frame's by default (so [`PointTracker::tracks`] can return them all), or, with
 //! [`TrackerOptions::history`] = `Some(k)`, once every query frame has arrived only the last
 //! `k` to `2k` frames' (read [`PointTracker::frame`] as frames arrive), so memory stays flat
-//! however long the stream (`examples/soak.rs` measures).
+//! however long the stream (`examples/soak.rs` measures). With the Viterbi decoder and
+//! [`TrackerOptions::lag`] = `Some(L)` a frame's points are final `L` frames after it arrives
+//! (fixed-lag smoothing; the newer frames hold the provisional argmax).
 //! Batch: [`PointTracker::push_frames`] encodes several frames at once, two (or
 //! [`TrackerOptions::threads`]) in flight.
 //!
