@@ -65,6 +65,14 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
             Err(why) => format!("tract's ({why})"),
         }
     );
+    let v = pointst3r::ViterbiParams::default();
+    println!(
+        "decoders: argmax (default: each frame's cosine argmax on its own, the paper's); viterbi \
+         (--decode viterbi: a path through each query's {} best local maxima per frame, motion \
+         sigma {} px / cap {} px at 256 wide, temperature {}; offline, or streaming with --lag L: \
+         each frame final L frames after it arrives)",
+        v.k, v.sigma, v.cap, v.temperature
+    );
     let dir = match &a.model {
         Some(m) => m.clone(),
         None => default_model(a.precision.as_deref())?,
