@@ -99,6 +99,11 @@ enum Scale {
     Entry(Vec<f32>),
 }
 
+/// Entry `(i, t)` of an `[n, T, 3]` array.
+fn point(a: &ArrayView3<f32>, i: usize, t: usize) -> [f32; 3] {
+    [a[[i, t, 0]], a[[i, t, 1]], a[[i, t, 2]]]
+}
+
 /// `np.maximum(1e-12, x)` on float32 (NaN propagates).
 fn floor_eps(x: f32) -> f32 {
     const EPS: f32 = 1e-12;
@@ -205,20 +210,8 @@ pub fn tapvid3d_metrics_with_depth(
     if let Some(d) = &threshold_depth {
         check2(WHAT, "threshold_depth", d, n, num_frames)?;
     }
-    let gt = |i: usize, t: usize| {
-        [
-            gt_tracks[[i, t, 0]],
-            gt_tracks[[i, t, 1]],
-            gt_tracks[[i, t, 2]],
-        ]
-    };
-    let pred = |i: usize, t: usize| {
-        [
-            pred_tracks[[i, t, 0]],
-            pred_tracks[[i, t, 1]],
-            pred_tracks[[i, t, 2]],
-        ]
-    };
+    let gt = |i: usize, t: usize| point(&gt_tracks, i, t);
+    let pred = |i: usize, t: usize| point(&pred_tracks, i, t);
 
     let scale = scale_of(
         gt_occluded,
@@ -376,20 +369,8 @@ fn scale_of(
 ) -> Result<Scale> {
     const WHAT: &str = "tapvid3d_metrics";
     let (n, num_frames) = gt_occluded.dim();
-    let gt = |i: usize, t: usize| {
-        [
-            gt_tracks[[i, t, 0]],
-            gt_tracks[[i, t, 1]],
-            gt_tracks[[i, t, 2]],
-        ]
-    };
-    let pred = |i: usize, t: usize| {
-        [
-            pred_tracks[[i, t, 0]],
-            pred_tracks[[i, t, 1]],
-            pred_tracks[[i, t, 2]],
-        ]
-    };
+    let gt = |i: usize, t: usize| point(&gt_tracks, i, t);
+    let pred = |i: usize, t: usize| point(&pred_tracks, i, t);
 
     // Query frames, for the scalings that need them.
     let query_frames = || -> Result<Vec<usize>> {
