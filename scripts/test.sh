@@ -13,6 +13,11 @@ if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c "import numpy, PIL, py
     -r python/requirements-test.txt
 fi
 export POINTST3R_TEST_PYTHON="$PWD/$venv/bin/python"
+# The single-file build (the int8 bundle compiled in) for tests/deploy.rs; built first, since
+# the test build then relinks target/debug/pointst3r without the feature.
+cargo build --quiet --features embed-model --bin pointst3r
+mkdir -p target/embedded && cp target/debug/pointst3r target/embedded/pointst3r
+export POINTST3R_EMBEDDED_EXE="$PWD/target/embedded/pointst3r"
 cargo test --workspace --all-targets "$@"
 # The Python package, installed as a user would (`pip install ./python`: a release build).
 "$venv/bin/pip" install --quiet --disable-pip-version-check ./python

@@ -127,3 +127,82 @@ fn a_copied_executable_tracks_as_the_source_tree_one() {
         std::fs::read_to_string(&b).unwrap()
     );
 }
+
+/// The `embed-model` build (`scripts/test.sh` builds it and names it in
+/// `$POINTST3R_EMBEDDED_EXE`): alone in an empty folder, started from another one with no
+/// `$POINTST3R_MODEL` and no `$HOME`, it finds the bundle compiled into it and tracks the clip
+/// as the source-tree executable does with the same bundle's folder.
+#[cfg(unix)]
+#[test]
+fn an_embedded_executable_needs_nothing_beside_it() {
+    let Some(built) = std::env::var_os("POINTST3R_EMBEDDED_EXE") else {
+        eprintln!(
+            "not run: $POINTST3R_EMBEDDED_EXE names no `--features embed-model` build \
+             (scripts/test.sh builds one and sets it)"
+        );
+        return;
+    };
+    let t = tempfile::tempdir().unwrap();
+    let bin = t.path().join("alone");
+    std::fs::create_dir_all(&bin).unwrap();
+    let exe = bin.join("pointst3r");
+    if std::fs::hard_link(&built, &exe).is_err() {
+        std::fs::copy(&built, &exe).unwrap();
+    }
+    let elsewhere = t.path().join("work");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    // The int8 kernels are chosen by timing at load unless forced; both runs force the same.
+    let run_alone = |exe: &Path, cwd: &Path, args: &[&str]| {
+        let out = Command::new(exe)
+            .args(args)
+            .current_dir(cwd)
+            .env_remove("POINTST3R_MODEL")
+            .env_remove("HOME")
+            .env_remove("XDG_CACHE_HOME")
+            .env("POINTST3R_INT8_KERNEL", "ours")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.success(), text)
+    };
+    let (ok, text) = run_alone(&exe, &elsewhere, &["info"]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("<embedded pointst3r-small-int8>")
+            && text.contains("compiled into the executable"),
+        "{text}"
+    );
+    let f = root().join("assets/clip").display().to_string();
+    let (a, b) = (t.path().join("alone.csv"), t.path().join("here.csv"));
+    let args = |out: &Path| {
+        vec![
+            "track".to_string(),
+            "--frames".into(),
+            f.clone(),
+            "--grid".into(),
+            "3".into(),
+            "--threads".into(),
+            "1".into(),
+            "--out".into(),
+            out.display().to_string(),
+        ]
+    };
+    let a_args = args(&a);
+    let a_refs: Vec<&str> = a_args.iter().map(String::as_str).collect();
+    let (ok, text) = run_alone(&exe, &elsewhere, &a_refs);
+    assert!(ok, "{text}");
+    let model = root()
+        .join("models/pointst3r-small-int8")
+        .display()
+        .to_string();
+    let mut b_args = args(&b);
+    b_args.extend(["--model".to_string(), model]);
+    let b_refs: Vec<&str> = b_args.iter().map(String::as_str).collect();
+    let (ok, text) = run_alone(Path::new(env!("CARGO_BIN_EXE_pointst3r")), &root(), &b_refs);
+    assert!(ok, "{text}");
+    assert_eq!(
+        std::fs::read_to_string(&a).unwrap(),
+        std::fs::read_to_string(&b).unwrap()
+    );
+}

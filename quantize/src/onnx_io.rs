@@ -121,7 +121,12 @@ pub struct ExternalRef {
 /// `location`, non-numeric `offset` / `length`) are errors naming the tensor.
 pub fn external_refs(path: &Path) -> Result<Vec<ExternalRef>> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let model = ModelProto::decode(bytes.as_slice())
+    external_refs_in(path, &bytes)
+}
+
+/// [`external_refs`] of a graph's bytes already in memory (`path` names it in errors).
+pub fn external_refs_in(path: &Path, bytes: &[u8]) -> Result<Vec<ExternalRef>> {
+    let model = ModelProto::decode(bytes)
         .map_err(|e| Error::format(path, format!("not an ONNX model: {e}")))?;
     let graph = model
         .graph

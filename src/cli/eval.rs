@@ -10,9 +10,9 @@ use pointst3r::data::{self};
 use pointst3r::eval::{self, MergedPredictions, PredictionWriter, StaticTracker, Tracker};
 use pointst3r::io::{self};
 use pointst3r::metrics::QueryMode;
-use pointst3r::{Bundle, ModelTracker, TrackerOptions};
+use pointst3r::{ModelTracker, TrackerOptions};
 
-use super::{bar, check_output, default_model, warn_if_slow, DatasetArgs, DecodeArgs};
+use super::{bar, check_output, open_model, warn_if_slow, DatasetArgs, DecodeArgs};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Protocol {
@@ -177,12 +177,8 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
 
 /// The model tracker `eval` runs (with a spinner counting decoded pairs).
 fn eval_model_tracker(a: &EvalArgs, mp: &indicatif::MultiProgress) -> Result<ModelTracker> {
-    let dir = match &a.model {
-        Some(d) => d.clone(),
-        None => default_model(a.precision.as_deref())?,
-    };
-    let bundle =
-        Bundle::open(&dir).with_context(|| format!("opening model bundle {}", dir.display()))?;
+    let bundle = open_model(a.model.as_deref(), a.precision.as_deref())?;
+    let dir = bundle.dir().to_path_buf();
     warn_if_slow(&bundle);
     let mut opts = TrackerOptions {
         refine: a.refine,
@@ -224,12 +220,8 @@ fn options_3d(a: &EvalArgs) -> Result<eval::three_d::Options3d> {
         }
         Some(Lift::GtDepth) => Lifting::GroundTruthDepth,
         Some(Lift::Pointmap) => {
-            let dir = match &a.model {
-                Some(d) => d.clone(),
-                None => default_model(a.precision.as_deref())?,
-            };
-            let bundle = Bundle::open(&dir)
-                .with_context(|| format!("opening model bundle {}", dir.display()))?;
+            let bundle = open_model(a.model.as_deref(), a.precision.as_deref())?;
+            let dir = bundle.dir().to_path_buf();
             let net = pointst3r::Network::load_with(
                 &bundle,
                 pointst3r::LoadOptions {

@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use pointst3r::{Bundle, Network};
+use pointst3r::Network;
 
-use super::{cpu_name, default_model};
+use super::{cpu_name, open_model};
 
 #[derive(Args)]
 pub struct InfoArgs {
@@ -73,24 +73,25 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
          each frame final L frames after it arrives)",
         v.k, v.sigma, v.cap, v.temperature
     );
-    let dir = match &a.model {
-        Some(m) => m.clone(),
-        None => default_model(a.precision.as_deref())?,
-    };
-    let bundle = Bundle::open(&dir).with_context(|| format!("opening {}", dir.display()))?;
+    let bundle = open_model(a.model.as_deref(), a.precision.as_deref())?;
+    let dir = bundle.dir().to_path_buf();
     let m = bundle.manifest();
     let bytes: u64 = m.files.values().map(|f| f.bytes).sum();
     println!(
-        "\nbundle: {} ({}), precision {}, {:.1} MB on disk, input {}x{}",
+        "\nbundle: {} ({}), precision {}, {:.1} MB {}, input {}x{}",
         m.name,
         dir.display(),
         m.precision,
         bytes as f64 / 1e6,
+        if bundle.embedded().is_some() {
+            "compiled into the executable"
+        } else {
+            "on disk"
+        },
         m.input.width,
         m.input.height
     );
-    let text = std::fs::read_to_string(bundle.manifest_path())?;
-    let json: serde_json::Value = serde_json::from_str(&text)?;
+    let json: serde_json::Value = serde_json::from_slice(&bundle.manifest_bytes()?)?;
     let layers = &json["quantization"]["layers"];
     let net = Network::load_with(
         &bundle,

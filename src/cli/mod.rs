@@ -146,9 +146,19 @@ pub(crate) fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
-/// The committed default bundle (the library's [`pointst3r::runtime::bundle::default_dir`]).
-pub(crate) fn default_model(precision: Option<&str>) -> Result<PathBuf> {
-    Ok(pointst3r::runtime::bundle::default_dir(precision)?)
+/// The bundle `--model` names, else the default one (the library's
+/// [`pointst3r::runtime::bundle::open_default`]: `$POINTST3R_MODEL`, the bundle compiled into an
+/// `embed-model` build, then the folders beside the executable and the source tree's).
+pub(crate) fn open_model(
+    model: Option<&std::path::Path>,
+    precision: Option<&str>,
+) -> Result<Bundle> {
+    use anyhow::Context;
+    match model {
+        Some(d) => Bundle::open(d).with_context(|| format!("opening model bundle {}", d.display())),
+        None => pointst3r::runtime::bundle::open_default(precision)
+            .context("opening the default model bundle"),
+    }
 }
 
 /// Prints the CPU warning for `bundle`'s precision, if this CPU would run it slowly.

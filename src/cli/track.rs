@@ -8,9 +8,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use pointst3r::io::frames::FrameSource;
 use pointst3r::io::{self, tracks};
-use pointst3r::{viz, Bundle, Network, PointTracker, TrackerOptions};
+use pointst3r::{viz, Network, PointTracker, TrackerOptions};
 
-use super::{bar, check_output, default_model, warn_if_slow, DecodeArgs};
+use super::{bar, check_output, open_model, warn_if_slow, DecodeArgs};
 
 #[derive(Args)]
 pub struct TrackArgs {
@@ -121,10 +121,6 @@ pub fn cmd_track(a: TrackArgs) -> Result<()> {
             check_output(v, a.force, &inputs)?;
         }
     }
-    let dir = match &a.model {
-        Some(d) => d.clone(),
-        None => default_model(a.precision.as_deref())?,
-    };
     let mut opts = TrackerOptions {
         three_d: a.three_d,
         refine: a.refine,
@@ -136,8 +132,8 @@ pub fn cmd_track(a: TrackArgs) -> Result<()> {
     if let Some(n) = a.threads {
         opts.threads = n.max(1);
     }
-    let bundle =
-        Bundle::open(&dir).with_context(|| format!("opening model bundle {}", dir.display()))?;
+    let bundle = open_model(a.model.as_deref(), a.precision.as_deref())?;
+    let dir = bundle.dir().to_path_buf();
     warn_if_slow(&bundle);
     let (iw, ih) = bundle.input_size();
     eprintln!(

@@ -76,6 +76,49 @@ pub struct Manifest {
 pub struct Bundle {
     dir: PathBuf,
     manifest: Manifest,
+    /// The files, when the bundle is compiled into the executable (`dir` is then a name).
+    embedded: Option<&'static Embedded>,
+}
+
+/// A bundle compiled into the executable (the `embed-model` feature): each file's bytes, read
+/// in place from the executable's mapped pages (`build.rs` writes the table).
+#[derive(Debug)]
+pub struct Embedded {
+    /// The bundle folder's name (`pointst3r-small-int8`).
+    pub name: &'static str,
+    /// The folder it was compiled from (for messages).
+    pub source: &'static str,
+    /// `model.json` and every file it lists, by name.
+    pub files: &'static [(&'static str, &'static [u8])],
+}
+
+impl Embedded {
+    /// The bytes of file `name`, if the bundle has it.
+    pub fn file(&self, name: &str) -> Option<&'static [u8]> {
+        self.files.iter().find(|(n, _)| *n == name).map(|(_, b)| *b)
+    }
+
+    /// How the bundle is shown in messages and `info`: `<embedded pointst3r-small-int8>`.
+    pub fn label(&self) -> PathBuf {
+        PathBuf::from(format!("<embedded {}>", self.name))
+    }
+}
+
+#[cfg(feature = "embed-model")]
+mod compiled {
+    include!(concat!(env!("OUT_DIR"), "/embedded.rs"));
+}
+
+/// The bundle compiled into this executable, if it was built with `--features embed-model`.
+pub fn embedded() -> Option<&'static Embedded> {
+    #[cfg(feature = "embed-model")]
+    {
+        Some(&compiled::EMBEDDED)
+    }
+    #[cfg(not(feature = "embed-model"))]
+    {
+        None
+    }
 }
 
 /// The largest model.json read (real ones are a few KB).
@@ -118,25 +161,49 @@ pub fn default_dir(precision: Option<&str>) -> Result<PathBuf> {
     default_dir_in(precision, &default_roots())
 }
 
+/// The default bundle, opened: `$POINTST3R_MODEL` (fp32) if set; else the bundle compiled into
+/// the executable (`embed-model` builds) when no precision is asked for or it is the one asked
+/// for; else the first folder of [`default_dir`]. The error names every place looked.
+pub fn open_default(precision: Option<&str>) -> Result<Bundle> {
+    open_default_in(precision, &default_roots())
+}
+
+/// [`open_default`] over given `models` folders (see [`default_dir_in`]).
+pub fn open_default_in(precision: Option<&str>, roots: &[PathBuf]) -> Result<Bundle> {
+    let env_set = std::env::var_os("POINTST3R_MODEL").is_some_and(|p| !p.is_empty());
+    if let Some(e) = embedded() {
+        let wanted = default_name(precision)?;
+        let fp32 = matches!(precision, None | Some("fp32"));
+        if !(env_set && fp32) && (precision.is_none() || e.name == wanted) {
+            return Bundle::open_embedded(e);
+        }
+    }
+    let dir = default_dir_in(precision, roots)?;
+    Bundle::open(&dir)
+}
+
+/// The committed default bundle's folder name at `precision`.
+fn default_name(precision: Option<&str>) -> Result<String> {
+    match precision.unwrap_or("fp32") {
+        "fp32" => Ok("pointst3r-small".into()),
+        "fp16" => Ok("pointst3r-small-fp16".into()),
+        "int8" => Ok("pointst3r-small-int8".into()),
+        p => Err(Error::Invalid(format!(
+            "precision `{p}`: the committed model comes as fp32, fp16 or int8"
+        ))),
+    }
+}
+
 /// [`default_dir`] over given `models` folders (in order), after `$POINTST3R_MODEL`: for
 /// front ends with a place of their own (a Python package's data) to put first.
 pub fn default_dir_in(precision: Option<&str>, roots: &[PathBuf]) -> Result<PathBuf> {
-    let suffix = match precision.unwrap_or("fp32") {
-        "fp32" => {
-            if let Some(p) = std::env::var_os("POINTST3R_MODEL").filter(|p| !p.is_empty()) {
-                return Ok(PathBuf::from(p));
-            }
-            ""
+    let name = default_name(precision)?;
+    if matches!(precision, None | Some("fp32")) {
+        if let Some(p) = std::env::var_os("POINTST3R_MODEL").filter(|p| !p.is_empty()) {
+            return Ok(PathBuf::from(p));
         }
-        "fp16" => "-fp16",
-        "int8" => "-int8",
-        p => {
-            return Err(Error::Invalid(format!(
-                "precision `{p}`: the committed model comes as fp32, fp16 or int8"
-            )))
-        }
-    };
-    find_bundle(&format!("pointst3r-small{suffix}"), roots)
+    }
+    find_bundle(&name, roots)
 }
 
 /// The `models` folders [`default_dir`] searches, in order: `<exe dir>/models`,
@@ -169,7 +236,8 @@ pub fn find_bundle(name: &str, roots: &[PathBuf]) -> Result<PathBuf> {
         std::io::Error::new(
             std::io::ErrorKind::NotFound,
             format!(
-                "no model given and the default bundle `{name}` is in none of the places looked                  ({}); set $POINTST3R_MODEL or pass a bundle folder",
+                "no model given and the default bundle `{name}` is in none of the places looked \
+                 ({}); set $POINTST3R_MODEL or pass a bundle folder",
                 candidates
                     .iter()
                     .map(|p| p.display().to_string())
@@ -222,11 +290,89 @@ impl Bundle {
             // serde_json names the missing or mistyped member in its message.
             Error::format(&mpath, format!("invalid model.json: {e}"))
         })?;
-        let b = Bundle { dir, manifest };
+        let b = Bundle {
+            dir,
+            manifest,
+            embedded: None,
+        };
         b.validate(&mpath)?;
         b.check_files(verify)?;
         b.check_graph_references()?;
         Ok(b)
+    }
+
+    /// Opens a bundle compiled into the executable ([`embedded`]), validating it as
+    /// [`Bundle::open`] does a folder: every listed file present at its size and SHA-256.
+    pub fn open_embedded(e: &'static Embedded) -> Result<Self> {
+        let dir = e.label();
+        let mpath = dir.join("model.json");
+        let bytes = e
+            .file("model.json")
+            .ok_or_else(|| Error::format(&mpath, "not compiled in"))?;
+        let text = std::str::from_utf8(bytes)
+            .map_err(|err| Error::format(&mpath, format!("not UTF-8 ({err})")))?;
+        let manifest: Manifest = serde_json::from_str(text)
+            .map_err(|err| Error::format(&mpath, format!("invalid model.json: {err}")))?;
+        let b = Bundle {
+            dir,
+            manifest,
+            embedded: Some(e),
+        };
+        b.validate(&mpath)?;
+        let checks: Vec<Result<()>> = {
+            use rayon::prelude::*;
+            let files: Vec<_> = b.manifest.files.iter().collect();
+            files
+                .into_par_iter()
+                .map(|(name, spec)| {
+                    let path = b.dir.join(name);
+                    let data = e.file(name).ok_or_else(|| {
+                        Error::field(
+                            b.manifest_path(),
+                            "files",
+                            format!("`{name}` is not compiled in"),
+                        )
+                    })?;
+                    if data.len() as u64 != spec.bytes {
+                        return Err(Error::format(
+                            &path,
+                            format!("{} bytes, model.json says {}", data.len(), spec.bytes),
+                        ));
+                    }
+                    let got = sha256_bytes(data);
+                    if !got.eq_ignore_ascii_case(&spec.sha256) {
+                        return Err(Error::format(
+                            &path,
+                            format!("SHA-256 {got}, model.json says {}", spec.sha256),
+                        ));
+                    }
+                    Ok(())
+                })
+                .collect()
+        };
+        checks.into_iter().collect::<Result<()>>()?;
+        b.check_graph_references()?;
+        Ok(b)
+    }
+
+    /// The files, when the bundle is compiled into the executable.
+    pub fn embedded(&self) -> Option<&'static Embedded> {
+        self.embedded
+    }
+
+    /// The bytes of `model.json` as opened.
+    pub fn manifest_bytes(&self) -> Result<std::borrow::Cow<'static, [u8]>> {
+        match self.embedded {
+            Some(e) => Ok(std::borrow::Cow::Borrowed(
+                e.file("model.json").expect("checked by open_embedded"),
+            )),
+            None => {
+                let p = self.manifest_path();
+                Ok(std::borrow::Cow::Owned(
+                    std::fs::read(&p).map_err(|e| Error::io(&p, e))?,
+                ))
+            }
+        }
     }
 
     fn validate(&self, mpath: &Path) -> Result<()> {
@@ -405,7 +551,13 @@ impl Bundle {
     fn check_graph_references(&self) -> Result<()> {
         for (g, spec) in &self.manifest.graphs {
             let path = self.dir.join(&spec.file);
-            let refs = pointst3r_quantize::onnx_io::external_refs(&path)?;
+            let refs = match self.embedded {
+                Some(e) => pointst3r_quantize::onnx_io::external_refs_in(
+                    &path,
+                    e.file(&spec.file).expect("listed files are compiled in"),
+                )?,
+                None => pointst3r_quantize::onnx_io::external_refs(&path)?,
+            };
             for r in refs {
                 let field = format!("initializer `{}` external_data", r.tensor);
                 let Some(file) = self.manifest.files.get(&r.location) else {
@@ -488,6 +640,13 @@ impl Bundle {
             .map(|f| f.bytes)
             .sum()
     }
+}
+
+/// Hex SHA-256 of bytes in memory.
+pub fn sha256_bytes(data: &[u8]) -> String {
+    super::verified::count_hash();
+    let digest = sha2::Sha256::digest(data);
+    digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Hex SHA-256 of a file, streamed.

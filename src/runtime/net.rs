@@ -199,8 +199,11 @@ fn plan_kernels(plan: &Plan) -> std::collections::BTreeMap<String, usize> {
 
 /// Loads and optimises one graph; with `outputs`, only those outputs (by name, in that
 /// order) stay, and whatever only the others need is cut from the plan.
+/// With `embedded`, the graph and its weights are read from the executable's bytes
+/// ([`super::bundle::Embedded`]) and `path` only names them.
 fn load_plan(
     path: &Path,
+    embedded: Option<&'static super::bundle::Embedded>,
     inputs: &[Vec<usize>],
     outputs: Option<&[&str]>,
     int8: super::ops::int8linear::Int8Policy,
@@ -210,9 +213,12 @@ fn load_plan(
         || path.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
     ));
-    let mut model = tract_onnx::onnx()
-        .model_for_path(path)
-        .map_err(|e| tract_err(path, "cannot load ONNX graph", e))?;
+    let mut model = match embedded {
+        None => tract_onnx::onnx()
+            .model_for_path(path)
+            .map_err(|e| tract_err(path, "cannot load ONNX graph", e))?,
+        Some(e) => parse_embedded(path, e)?,
+    };
     phases.lap("parse");
     for (i, shape) in inputs.iter().enumerate() {
         model = model
@@ -238,6 +244,80 @@ fn load_plan(
         .map_err(|e| tract_err(path, "cannot plan graph", e))?;
     phases.lap("plan");
     Ok(plan)
+}
+
+/// Serves a graph's external data from an embedded bundle's files (by `location`, which
+/// [`super::bundle::Bundle::open_embedded`] checked names one of them, in bounds).
+struct EmbeddedData(&'static super::bundle::Embedded);
+
+impl tract_onnx::data_resolver::ModelDataResolver for EmbeddedData {
+    fn read_bytes_from_path(
+        &self,
+        _buf: &mut Vec<u8>,
+        p: &Path,
+        _offset: usize,
+        _length: Option<usize>,
+    ) -> TractResult<()> {
+        tract_onnx::tract_core::internal::bail!(
+            "{}: an embedded bundle reads no files ({} was asked for)",
+            self.0.label().display(),
+            p.display()
+        )
+    }
+
+    fn read_external(
+        &self,
+        buf: &mut Vec<u8>,
+        _model_dir: &str,
+        location: &str,
+        offset: usize,
+        length: Option<usize>,
+    ) -> TractResult<()> {
+        let Some(data) = self.0.file(location) else {
+            tract_onnx::tract_core::internal::bail!(
+                "`{location}` is not a file of the embedded bundle"
+            )
+        };
+        let end = length.map_or(Some(data.len()), |l| offset.checked_add(l));
+        match end.filter(|&e| offset <= e && e <= data.len()) {
+            Some(end) => {
+                buf.extend_from_slice(&data[offset..end]);
+                Ok(())
+            }
+            None => tract_onnx::tract_core::internal::bail!(
+                "bytes {offset}..{end:?} of `{location}`, which has {}",
+                data.len()
+            ),
+        }
+    }
+}
+
+/// Parses the graph `path` names from an embedded bundle's bytes.
+fn parse_embedded(
+    path: &Path,
+    e: &'static super::bundle::Embedded,
+) -> Result<tract_onnx::prelude::InferenceModel> {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+    let bytes = name
+        .as_deref()
+        .and_then(|n| e.file(n))
+        .ok_or_else(|| Error::format(path, "not a file of the embedded bundle"))?;
+    let mut onnx = tract_onnx::onnx();
+    onnx.provider = std::sync::Arc::new(EmbeddedData(e));
+    let proto = onnx
+        .proto_model_for_read(&mut std::io::Cursor::new(bytes))
+        .map_err(|err| tract_err(path, "cannot load ONNX graph", err))?;
+    let dir = e.label();
+    let parsed = onnx
+        .parse(&proto, dir.to_str())
+        .map_err(|err| tract_err(path, "cannot load ONNX graph", err))?;
+    if !parsed.unresolved_inputs.is_empty() {
+        return Err(Error::format(
+            path,
+            format!("unresolved inputs {:?}", parsed.unresolved_inputs),
+        ));
+    }
+    Ok(parsed.model)
 }
 
 impl Network {
@@ -324,12 +404,13 @@ impl Network {
         // The graphs are parsed and optimised in parallel (tract's passes are single-threaded):
         // the encoder and the pointmap graph beside the decoder.
         let enc_inputs = [espec.inputs[0].shape.clone()];
+        let emb = bundle.embedded();
         let (encoder, decoder, pointmap) = std::thread::scope(|s| {
-            let enc = s.spawn(|| load_plan(&epath, &enc_inputs, None, opts.int8_kernel));
+            let enc = s.spawn(|| load_plan(&epath, emb, &enc_inputs, None, opts.int8_kernel));
             let pm = pm_shapes
                 .as_ref()
-                .map(|shapes| s.spawn(|| load_plan(&pmpath, shapes, None, opts.int8_kernel)));
-            let dec = load_plan(&dpath, &dec_inputs, Some(&read), opts.int8_kernel);
+                .map(|shapes| s.spawn(|| load_plan(&pmpath, emb, shapes, None, opts.int8_kernel)));
+            let dec = load_plan(&dpath, emb, &dec_inputs, Some(&read), opts.int8_kernel);
             let join = |h: std::thread::ScopedJoinHandle<'_, Result<Plan>>| {
                 h.join().unwrap_or_else(|_| {
                     Err(Error::Invalid(
@@ -587,7 +668,14 @@ mod tests {
 
         let dspec = &bundle.manifest().graphs["decoder"];
         let shapes: Vec<Vec<usize>> = dspec.inputs.iter().map(|t| t.shape.clone()).collect();
-        let full = load_plan(&dir.join(&dspec.file), &shapes, None, Default::default()).unwrap();
+        let full = load_plan(
+            &dir.join(&dspec.file),
+            None,
+            &shapes,
+            None,
+            Default::default(),
+        )
+        .unwrap();
         let all = full.run(tvec!(a.0.clone(), b.0.clone())).unwrap();
         assert_eq!(all.len(), dspec.outputs.len());
         let by_name = |name: &str| {
