@@ -19,6 +19,10 @@ cargo build --quiet --features embed-model --bin pointst3r
 mkdir -p target/embedded && cp target/debug/pointst3r target/embedded/pointst3r
 export POINTST3R_EMBEDDED_EXE="$PWD/target/embedded/pointst3r"
 cargo test --workspace --all-targets "$@"
-# The Python package, installed as a user would (`pip install ./python`: a release build).
-"$venv/bin/pip" install --quiet --disable-pip-version-check ./python
-POINTST3R_CLI="$PWD/target/debug/pointst3r" "$venv/bin/python" -m pytest -q python/tests
+# The Python package as a user gets it: the distributable wheel (scripts/wheel.sh: a release
+# build carrying the bundles and the executable), installed here and, by
+# python/tests/test_wheel.py, into a fresh environment outside the clone.
+wheel="$(PYTHON="$PWD/$venv/bin/python" ./scripts/wheel.sh target/wheels | tail -1)"
+"$venv/bin/pip" install --quiet --disable-pip-version-check --force-reinstall --no-deps "$wheel"
+POINTST3R_WHEEL="$PWD/$wheel" POINTST3R_CLI="$PWD/target/debug/pointst3r" \
+  "$venv/bin/python" -m pytest -q python/tests

@@ -149,3 +149,81 @@ fn c_example_tracks_like_the_cli() {
         "{stderr}"
     );
 }
+
+/// The shared library, copied into a prefix's `lib/` (as the release archive has it), looks for
+/// the default bundle in that prefix's `share/pointst3r/models` first: a corrupt bundle there is
+/// the error (named by its path), a good one is used, from any working directory.
+#[cfg(target_os = "linux")]
+#[test]
+fn shared_library_finds_the_bundle_beside_it() {
+    let target = target_dir();
+    let so = ["deps/libpointst3r_c.so", "libpointst3r_c.so"]
+        .iter()
+        .map(|p| target.join(p))
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| panic!("libpointst3r_c.so was not built in {}", target.display()));
+    let tmp = tempfile::tempdir().unwrap();
+    let prefix = tmp.path().join("prefix");
+    let lib = prefix.join("lib");
+    std::fs::create_dir_all(&lib).unwrap();
+    std::fs::copy(&so, lib.join("libpointst3r_c.so")).unwrap();
+    let root = root();
+    let exe = tmp.path().join("track");
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let out = Command::new(&cc)
+        .args(["-O2", "-std=c11", "-D_DEFAULT_SOURCE", "-I"])
+        .arg(root.join("capi/include"))
+        .arg(root.join("capi/examples/track.c"))
+        .arg(format!("-L{}", lib.display()))
+        .arg("-lpointst3r_c")
+        .arg(format!("-Wl,-rpath,{}", lib.display()))
+        .arg("-o")
+        .arg(&exe)
+        .output()
+        .unwrap_or_else(|e| panic!("running {cc}: {e}"));
+    assert!(
+        out.status.success(),
+        "{cc} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let frames = tmp.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    for t in 0..2 {
+        let name = format!("{t:05}.jpg");
+        std::fs::copy(root.join("assets/clip").join(&name), frames.join(&name)).unwrap();
+    }
+    let queries = root.join("assets/clip/queries.csv");
+    let models = prefix.join("share/pointst3r/models");
+    let bundle = models.join("pointst3r-small");
+    std::fs::create_dir_all(&bundle).unwrap();
+    std::fs::write(bundle.join("model.json"), "{").unwrap();
+    let elsewhere = tmp.path().join("work");
+    std::fs::create_dir(&elsewhere).unwrap();
+    let track = || {
+        Command::new(&exe)
+            .arg(&frames)
+            .arg(&queries)
+            .arg(elsewhere.join("out.csv"))
+            .current_dir(&elsewhere)
+            .env_remove("POINTST3R_MODEL")
+            // cargo points the loader at target/<profile>/deps, ahead of the rpath
+            .env_remove("LD_LIBRARY_PATH")
+            .output()
+            .unwrap()
+    };
+    let run = track();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains(&bundle.join("model.json").display().to_string()),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&bundle).unwrap();
+    std::os::unix::fs::symlink(root.join("models/pointst3r-small"), &bundle).unwrap();
+    let run = track();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+}

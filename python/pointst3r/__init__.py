@@ -29,6 +29,14 @@ from . import _native
 
 __version__ = _native.__version__
 
+# A wheel carries the default bundles in the package (`pointst3r/share/pointst3r/models/`,
+# beside its `pointst3r/bin/pointst3r`; scripts/wheel.sh): searched first, before the places
+# the library looks (beside the executable, ./models, the source tree the package was built
+# from).
+_native._set_package_models(
+    os.path.join(os.path.dirname(os.path.abspath(__file__)), "share", "pointst3r", "models")
+)
+
 __all__ = [
     "Tracker",
     "default_model",

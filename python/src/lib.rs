@@ -216,7 +216,7 @@ impl Tracker {
         };
         let dir = match model {
             Some(d) => d,
-            None => bundle::default_dir(precision.as_deref()).map_err(py_err)?,
+            None => default_dir(precision.as_deref())?,
         };
         let mut opts = TrackerOptions {
             three_d,
@@ -461,7 +461,7 @@ fn options_3d(
         Some("pointmap") => {
             let dir = match dir {
                 Some(d) => d.to_path_buf(),
-                None => bundle::default_dir(None).map_err(py_err)?,
+                None => default_dir(None)?,
             };
             let net = Network::load_with(
                 &Bundle::open(&dir).map_err(py_err)?,
@@ -515,7 +515,7 @@ fn evaluate(
     let ds = open_dataset(&dataset, format)?;
     let dir = match model {
         Some(d) => d,
-        None => bundle::default_dir(precision.as_deref()).map_err(py_err)?,
+        None => default_dir(precision.as_deref())?,
     };
     let mut opts = TrackerOptions::default();
     if let Some(n) = threads.filter(|&n| n > 0) {
@@ -637,11 +637,29 @@ fn read_frames(py: Python<'_>, path: PathBuf) -> PyResult<Py<PyAny>> {
         .unbind())
 }
 
+/// The package's own `models` folder (a wheel's bundles), set once by `__init__.py`.
+static PACKAGE_MODELS: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+
+/// Where the package's own bundles are (`<package>/models`): searched first for the default
+/// model, before the library's places ([`bundle::default_roots`]).
+#[pyfunction]
+fn _set_package_models(dir: PathBuf) {
+    let _ = PACKAGE_MODELS.set(dir);
+}
+
+/// The default bundle folder: `$POINTST3R_MODEL` (fp32), the package's own data, then the
+/// library's places (beside the executable, its prefix, `./models`, the source tree).
+fn default_dir(precision: Option<&str>) -> PyResult<PathBuf> {
+    let mut roots: Vec<PathBuf> = PACKAGE_MODELS.get().cloned().into_iter().collect();
+    roots.extend(bundle::default_roots());
+    bundle::default_dir_in(precision, &roots).map_err(py_err)
+}
+
 /// The committed default model folder at `precision` (fp32, fp16, int8).
 #[pyfunction]
 #[pyo3(signature = (precision=None))]
 fn default_model(precision: Option<String>) -> PyResult<PathBuf> {
-    bundle::default_dir(precision.as_deref()).map_err(py_err)
+    default_dir(precision.as_deref())
 }
 
 #[pymodule]
@@ -652,6 +670,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(score, m)?)?;
     m.add_function(wrap_pyfunction!(dataset_len, m)?)?;
     m.add_function(wrap_pyfunction!(default_model, m)?)?;
+    m.add_function(wrap_pyfunction!(_set_package_models, m)?)?;
     m.add_function(wrap_pyfunction!(read_frames, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -1,5 +1,6 @@
 """The Python package: tracks equal the CLI's, streaming equals batch, bad input raises."""
 
+import pathlib
 import shutil
 import threading
 
@@ -12,8 +13,11 @@ from conftest import CLIP, ROOT, run_cli
 
 
 def test_default_model_is_found():
+    # A wheel's own bundles come first (scripts/wheel.sh), else the source tree's.
     d = pointst3r.default_model()
-    assert (ROOT / "models" / "pointst3r-small").samefile(d)
+    own = pathlib.Path(pointst3r.__file__).parent / "share" / "pointst3r" / "models"
+    want = own if own.is_dir() else ROOT / "models"
+    assert (want / "pointst3r-small").samefile(d)
     assert pointst3r.default_model("int8").endswith("pointst3r-small-int8")
 
 
