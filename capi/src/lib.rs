@@ -652,6 +652,58 @@ pub unsafe extern "C" fn pt3_image_free(rgb: *mut u8, width: u32, height: u32) {
     }
 }
 
+/// The folders the default model is looked for in: beside this library when it is a shared
+/// one (`<lib dir>/models`, `<lib dir>/../share/pointst3r/models`: the release archive's
+/// `lib/` and `share/`), then the library's places ([`bundle::default_roots`]: beside the
+/// executable, its prefix, `./models`, the source tree).
+fn model_roots() -> Vec<PathBuf> {
+    let mut roots = Vec::new();
+    if let Some(dir) = library_dir() {
+        roots.push(dir.join("models"));
+        if let Some(prefix) = dir.parent() {
+            roots.push(prefix.join("share/pointst3r/models"));
+        }
+    }
+    for r in bundle::default_roots() {
+        if !roots.contains(&r) {
+            roots.push(r);
+        }
+    }
+    roots
+}
+
+/// The folder of the shared object holding this code (`None` when it is linked statically
+/// into the executable, whose folder [`bundle::default_roots`] already has, or unknown).
+#[cfg(unix)]
+fn library_dir() -> Option<PathBuf> {
+    use std::ffi::CStr;
+    use std::os::unix::ffi::OsStrExt;
+    let mut info: libc::Dl_info = unsafe {
+        // SAFETY: Dl_info is plain data (pointers and integers); all-zero is a valid value.
+        std::mem::zeroed()
+    };
+    let addr = model_roots as *const libc::c_void;
+    // SAFETY: dladdr only reads the address (a function of this object) and writes `info`.
+    let found = unsafe { libc::dladdr(addr, &mut info) };
+    if found == 0 || info.dli_fname.is_null() {
+        return None;
+    }
+    // SAFETY: dladdr succeeded, so dli_fname is a NUL-terminated path owned by the loader.
+    let name = unsafe { CStr::from_ptr(info.dli_fname) };
+    let path = PathBuf::from(std::ffi::OsStr::from_bytes(name.to_bytes()));
+    let exe = std::env::current_exe().ok();
+    let real = std::fs::canonicalize(&path).ok()?;
+    if exe.and_then(|e| std::fs::canonicalize(e).ok()).as_ref() == Some(&real) {
+        return None;
+    }
+    real.parent().map(std::path::Path::to_path_buf)
+}
+
+#[cfg(not(unix))]
+fn library_dir() -> Option<PathBuf> {
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -732,56 +784,4 @@ mod tests {
         assert!(last().contains("boom"));
         assert_eq!(guard(|| Ok(())), PT3_OK);
     }
-}
-
-/// The folders the default model is looked for in: beside this library when it is a shared
-/// one (`<lib dir>/models`, `<lib dir>/../share/pointst3r/models`: the release archive's
-/// `lib/` and `share/`), then the library's places ([`bundle::default_roots`]: beside the
-/// executable, its prefix, `./models`, the source tree).
-fn model_roots() -> Vec<PathBuf> {
-    let mut roots = Vec::new();
-    if let Some(dir) = library_dir() {
-        roots.push(dir.join("models"));
-        if let Some(prefix) = dir.parent() {
-            roots.push(prefix.join("share/pointst3r/models"));
-        }
-    }
-    for r in bundle::default_roots() {
-        if !roots.contains(&r) {
-            roots.push(r);
-        }
-    }
-    roots
-}
-
-/// The folder of the shared object holding this code (`None` when it is linked statically
-/// into the executable, whose folder [`bundle::default_roots`] already has, or unknown).
-#[cfg(unix)]
-fn library_dir() -> Option<PathBuf> {
-    use std::ffi::CStr;
-    use std::os::unix::ffi::OsStrExt;
-    let mut info: libc::Dl_info = unsafe {
-        // SAFETY: Dl_info is plain data (pointers and integers); all-zero is a valid value.
-        std::mem::zeroed()
-    };
-    let addr = model_roots as *const libc::c_void;
-    // SAFETY: dladdr only reads the address (a function of this object) and writes `info`.
-    let found = unsafe { libc::dladdr(addr, &mut info) };
-    if found == 0 || info.dli_fname.is_null() {
-        return None;
-    }
-    // SAFETY: dladdr succeeded, so dli_fname is a NUL-terminated path owned by the loader.
-    let name = unsafe { CStr::from_ptr(info.dli_fname) };
-    let path = PathBuf::from(std::ffi::OsStr::from_bytes(name.to_bytes()));
-    let exe = std::env::current_exe().ok();
-    let real = std::fs::canonicalize(&path).ok()?;
-    if exe.and_then(|e| std::fs::canonicalize(e).ok()).as_ref() == Some(&real) {
-        return None;
-    }
-    real.parent().map(std::path::Path::to_path_buf)
-}
-
-#[cfg(not(unix))]
-fn library_dir() -> Option<PathBuf> {
-    None
 }
