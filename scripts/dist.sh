@@ -2,7 +2,7 @@
 # The release archive (issue 27): pointst3r-<version>-<target>[-embedded].tar.gz holding
 #   bin/pointst3r                        the command (profile dist: stripped, fat LTO)
 #   share/pointst3r/models/<bundle>/     the default bundles, where bin/pointst3r looks
-#   lib/libpointst3r_c.{so,a}, include/pointst3r.h   the C library and its header
+#   lib/libpointst3r_c.so, include/pointst3r.h   the C library (shared) and its header
 #   README.md, LICENSE, THIRD-PARTY.txt  (every linked crate's licence, from cargo metadata)
 # Unpacked anywhere, `bin/pointst3r track --frames DIR --grid 8` works from any folder.
 #
@@ -16,6 +16,14 @@
 # executable needs is printed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# A bundle's model.json, the files it lists and its model card (README.md); no pictures.
+copy_bundle() {
+  mkdir -p "$2"
+  local f
+  for f in model.json README.md $(python3 -c 'import json, sys; print(" ".join(json.load(open(sys.argv[1]))["files"]))' "$1/model.json"); do
+    if [ -f "$1/$f" ]; then cp "$1/$f" "$2/"; fi
+  done
+}
 target="$(rustc -vV | sed -n 's/^host: //p')"
 embed=0
 out=target/archives
@@ -55,15 +63,16 @@ trap 'rm -rf "$stage"' EXIT
 root="$stage/$name"
 mkdir -p "$root/bin" "$root/lib" "$root/include"
 cp "$built/pointst3r" "$root/bin/"
-cp "$built/libpointst3r_c.so" "$built/libpointst3r_c.a" "$root/lib/"
-"${prefix}strip" --strip-debug "$root/lib/libpointst3r_c.a"
+# The shared library only: the static one is 180 MB even after LTO (every crate's objects);
+# `cargo build --profile dist -p pointst3r-capi` makes it for static linking.
+cp "$built/libpointst3r_c.so" "$root/lib/"
 "${prefix}strip" "$root/lib/libpointst3r_c.so"
 cp capi/include/pointst3r.h "$root/include/"
 cp README.md LICENSE "$root/"
 if [ "$embed" = 0 ]; then
   mkdir -p "$root/share/pointst3r/models"
   for b in pointst3r-small pointst3r-small-fp16 pointst3r-small-int8; do
-    cp -r "models/$b" "$root/share/pointst3r/models/"
+    copy_bundle "models/$b" "$root/share/pointst3r/models/$b"
   done
 fi
 {
@@ -74,10 +83,21 @@ fi
   cargo metadata --format-version 1 --filter-platform "$target" | python3 -c '
 import json, sys
 m = json.load(sys.stdin)
-ids = {n["id"] for n in m["resolve"]["nodes"]}
-for p in sorted(m["packages"], key=lambda p: p["name"]):
-    if p["id"] in ids and p.get("source"):
-        print(f"{p[\"name\"]} {p[\"version\"]}: {p.get(\"license\") or \"see \" + str(p.get(\"license_file\"))}")
+nodes = {n["id"]: n for n in m["resolve"]["nodes"]}
+pkgs = {p["id"]: p for p in m["packages"]}
+# what is linked: the normal (not dev, not build) dependencies of the command and the C library
+todo = [i for i, p in pkgs.items() if p["name"] in ("pointst3r", "pointst3r-capi") and not p.get("source")]
+seen = set()
+while todo:
+    i = todo.pop()
+    if i in seen:
+        continue
+    seen.add(i)
+    for d in nodes[i]["deps"]:
+        if any(k["kind"] is None for k in d["dep_kinds"]):
+            todo.append(d["pkg"])
+for p in sorted((pkgs[i] for i in seen if pkgs[i].get("source")), key=lambda p: (p["name"], p["version"])):
+    print("%s %s: %s" % (p["name"], p["version"], p.get("license") or "see " + str(p.get("license_file"))))
 '
 } > "$root/THIRD-PARTY.txt"
 mkdir -p "$out"

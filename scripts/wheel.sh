@@ -13,6 +13,14 @@
 # built by the pinned backend in pyproject.toml (`pip wheel`), as `pip install ./python` builds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# A bundle's model.json, the files it lists and its model card (README.md); no pictures.
+copy_bundle() {
+  mkdir -p "$2"
+  local f
+  for f in model.json README.md $(python3 -c 'import json, sys; print(" ".join(json.load(open(sys.argv[1]))["files"]))' "$1/model.json"); do
+    if [ -f "$1/$f" ]; then cp "$1/$f" "$2/"; fi
+  done
+}
 out="${1:-target/wheels}"
 python="${PYTHON:-python3}"
 bundles="${POINTST3R_WHEEL_BUNDLES:-pointst3r-small pointst3r-small-fp16 pointst3r-small-int8}"
@@ -31,35 +39,40 @@ mkdir -p "$pkg/bin" "$pkg/share/pointst3r/models"
 # Line tables are for debugging here; the copy in the wheel is stripped (29 MB, not 185).
 strip -o "$pkg/bin/pointst3r" target/release/pointst3r
 for b in $bundles; do
-  cp -r "models/$b" "$pkg/share/pointst3r/models/$b"
-  rm -f "$pkg/share/pointst3r/models/$b/README.md"
+  copy_bundle "models/$b" "$pkg/share/pointst3r/models/$b"
 done
 mkdir -p "$out"
-# manylinux_2_28 (glibc 2.28, 2018: Debian 10, Ubuntu 18.10, RHEL 8 and later): maturin checks
-# the extension's symbol versions against it (its auditwheel check) and strips it; the
-# executable is checked below.
-tag=manylinux_2_28
+# The manylinux tag is the newest glibc symbol version the executable needs (the extension is
+# built from the same code and libraries; maturin checks it against the tag, its auditwheel
+# check, and fails if it needs more). For an older tag, build on an older system.
+need="$(objdump -T "$pkg/bin/pointst3r" | grep -o 'GLIBC_[0-9.]*' | sort -uV | tail -1)"
+tag="manylinux_$(echo "${need#GLIBC_}" | tr . _)"
 MATURIN_PEP517_ARGS="--compatibility $tag --strip" \
   "$python" -m pip wheel --quiet --disable-pip-version-check --no-deps -w "$tmp" ./python
 built="$(ls "$tmp"/pointst3r-*.whl)"
 wheel="$out/$(basename "$built")"
 mv -f "$built" "$wheel"
-need="$(objdump -T "$pkg/bin/pointst3r" | grep -o 'GLIBC_[0-9.]*' | sort -uV | tail -1)"
-if [ "$(printf '%s\nGLIBC_2.28\n' "$need" | sort -V | tail -1)" != GLIBC_2.28 ]; then
-  echo "wheel.sh: bin/pointst3r needs $need, newer than $tag allows" >&2
-  exit 1
-fi
-"$python" - "$wheel" "$need" <<'PY'
+"$python" - "$wheel" "$need" "$tag" <<'PY'
 import sys, zipfile
 w = sys.argv[1]
 z = zipfile.ZipFile(w)
 names = z.namelist()
 exe = [i for i in z.infolist() if i.filename == "pointst3r/bin/pointst3r"]
+assert sys.argv[3] in w, f"{w}: not tagged {sys.argv[3]}"
 assert exe, f"{w}: no pointst3r/bin/pointst3r"
 assert (exe[0].external_attr >> 16) & 0o111, f"{w}: pointst3r/bin/pointst3r is not executable"
 models = sorted({n.split("/")[4] for n in names if n.startswith("pointst3r/share/pointst3r/models/")})
 size = sum(i.compress_size for i in z.infolist())
+import re, subprocess, tempfile
+ext = [n for n in names if re.match(r"pointst3r/_native.*\.so$", n)]
+assert ext, f"{w}: no extension module"
+with tempfile.NamedTemporaryFile(suffix=".so") as f:
+    f.write(z.read(ext[0]))
+    f.flush()
+    syms = subprocess.run(["objdump", "-T", f.name], capture_output=True, text=True).stdout
+ext_need = max(re.findall(r"GLIBC_([0-9.]+)", syms), key=lambda v: tuple(map(int, v.split("."))))
 print(f"{w}: {size / 1e6:.0f} MB, bundles {', '.join(models)}, executable "
-      f"{exe[0].file_size / 1e6:.0f} MB (needs {sys.argv[2]})", file=sys.stderr)
+      f"{exe[0].file_size / 1e6:.0f} MB (needs {sys.argv[2]}), extension needs GLIBC_{ext_need}",
+      file=sys.stderr)
 PY
 echo "$wheel"

@@ -206,3 +206,144 @@ fn an_embedded_executable_needs_nothing_beside_it() {
         std::fs::read_to_string(&b).unwrap()
     );
 }
+
+/// A release archive (`scripts/dist.sh`; named by `$POINTST3R_ARCHIVE`, run when set):
+/// unpacked into an empty folder and started from another one with no `$POINTST3R_MODEL` and no
+/// `$HOME`, its `bin/pointst3r` tracks the first frames of the clip as the source-tree one does.
+/// `$POINTST3R_ARCHIVE_RUNNER` runs a foreign architecture's (`qemu-aarch64 -L
+/// /usr/aarch64-linux-gnu`); its tracks are then compared within the tolerance of
+/// `scripts/capi-aarch64.sh` (positions 1e-3 px, scores 1e-5, visibility equal).
+#[cfg(unix)]
+#[test]
+fn a_release_archive_tracks_alone() {
+    let Some(archive) = std::env::var_os("POINTST3R_ARCHIVE") else {
+        eprintln!("not run: $POINTST3R_ARCHIVE names no archive (scripts/dist.sh makes one)");
+        return;
+    };
+    let runner: Vec<String> = std::env::var("POINTST3R_ARCHIVE_RUNNER")
+        .map(|r| r.split_whitespace().map(String::from).collect())
+        .unwrap_or_default();
+    let t = tempfile::tempdir().unwrap();
+    let unpacked = t.path().join("unpacked");
+    std::fs::create_dir(&unpacked).unwrap();
+    let ok = Command::new("tar")
+        .arg("-xzf")
+        .arg(&archive)
+        .arg("-C")
+        .arg(&unpacked)
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    let top: Vec<PathBuf> = std::fs::read_dir(&unpacked)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(top.len(), 1, "one top folder: {top:?}");
+    let exe = top[0].join("bin/pointst3r");
+    for f in [
+        "README.md",
+        "LICENSE",
+        "THIRD-PARTY.txt",
+        "include/pointst3r.h",
+    ] {
+        assert!(top[0].join(f).is_file(), "{f} missing from the archive");
+    }
+    let frames = t.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let n = if runner.is_empty() { 6 } else { 2 };
+    for k in 0..n {
+        let name = format!("{k:05}.jpg");
+        std::fs::copy(root().join("assets/clip").join(&name), frames.join(&name)).unwrap();
+    }
+    let elsewhere = t.path().join("work");
+    std::fs::create_dir(&elsewhere).unwrap();
+    let (a, b) = (t.path().join("archive.csv"), t.path().join("here.csv"));
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "track",
+            "--frames",
+            &frames.display().to_string(),
+            "--queries",
+            &root().join("assets/clip/queries.csv").display().to_string(),
+            "--threads",
+            "2",
+            "--out",
+            &out.display().to_string(),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let mut cmd = match runner.split_first() {
+        Some((r, rest)) => {
+            let mut c = Command::new(r);
+            c.args(rest).arg(&exe);
+            c
+        }
+        None => Command::new(&exe),
+    };
+    let out = cmd
+        .args(args(&a))
+        .current_dir(&elsewhere)
+        .env_remove("POINTST3R_MODEL")
+        .env_remove("HOME")
+        .env_remove("XDG_CACHE_HOME")
+        .env("POINTST3R_INT8_KERNEL", "ours")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The default bundle the archive's executable used is its own: fp32 unless embedded.
+    let embedded = top[0]
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .ends_with("-embedded");
+    let model = root()
+        .join(if embedded {
+            "models/pointst3r-small-int8"
+        } else {
+            "models/pointst3r-small"
+        })
+        .display()
+        .to_string();
+    let mut here = args(&b);
+    here.extend(["--model".to_string(), model]);
+    let out = Command::new(env!("CARGO_BIN_EXE_pointst3r"))
+        .args(&here)
+        .env("POINTST3R_INT8_KERNEL", "ours")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (ta, tb) = (
+        std::fs::read_to_string(&a).unwrap(),
+        std::fs::read_to_string(&b).unwrap(),
+    );
+    if runner.is_empty() {
+        assert_eq!(ta, tb);
+        return;
+    }
+    let rows = |s: &str| -> Vec<Vec<f64>> {
+        s.lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect()
+    };
+    let (ra, rb) = (rows(&ta), rows(&tb));
+    assert_eq!(ra.len(), rb.len());
+    for (x, y) in ra.iter().zip(&rb) {
+        assert_eq!(x[..2], y[..2]);
+        assert!(
+            (x[2] - y[2]).abs() < 1e-3 && (x[3] - y[3]).abs() < 1e-3,
+            "{x:?} {y:?}"
+        );
+        assert_eq!(x[4], y[4], "{x:?} {y:?}");
+        assert!((x[5] - y[5]).abs() < 1e-5, "{x:?} {y:?}");
+    }
+}
