@@ -36,7 +36,7 @@ tmp="$(mktemp -d)"
 trap 'rm -rf "${stage[@]}" "$tmp"' EXIT
 cargo build --release --quiet --bin pointst3r
 mkdir -p "$pkg/bin" "$pkg/share/pointst3r/models"
-# Line tables are for debugging here; the copy in the wheel is stripped (29 MB, not 185).
+# Line tables are for debugging here; the copy in the wheel is stripped (30 MB, not 192).
 strip -o "$pkg/bin/pointst3r" target/release/pointst3r
 for b in $bundles; do
   copy_bundle "models/$b" "$pkg/share/pointst3r/models/$b"
