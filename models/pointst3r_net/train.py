@@ -264,7 +264,11 @@ def train(args) -> dict:
         log_f.write(json.dumps(logs) + "\n")
         log_f.flush()
         if step % args.log_every == 0 or step == args.steps - 1:
-            print(f"step {step} loss {logs['total']:.4f} regr {logs['conf_regr']:.4f} "
+            # The pointmap heads run every --pointmap-every steps; on the others there is no
+            # regression term (logged as NaN in losses.jsonl), printed as "-".
+            regr = logs["conf_regr"]
+            regr = "-" if regr != regr else f"{regr:.4f}"
+            print(f"step {step} loss {logs['total']:.4f} regr {regr} "
                   f"mS {logs['match_static']:.3f} mD {logs['match_dynamic']:.3f} vis {logs['vis']:.3f} "
                   f"t {logs['time']:.0f}s", flush=True)
         if (step + 1) % args.save_every == 0 or step == args.steps - 1:
