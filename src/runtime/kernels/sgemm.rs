@@ -194,11 +194,23 @@ pub enum Isa {
     /// by two 16-column halves.
     Avx2,
     Avx512,
+    /// aarch64 NEON (32 q registers): the same packing, each 14 x 32 tile as 5 + 5 + 4 rows by
+    /// two 16-column halves of four 4-lane vectors. Not picked by [`Isa::detect`] unless
+    /// `POINTST3R_NEON_MATMUL=1`: it is tested under QEMU (bit-identical to the scalar kernel)
+    /// but its speed against tract's hand-written aarch64 kernels is not measured yet.
+    Neon,
 }
 
 impl Isa {
-    /// The widest kernel this CPU runs: AVX-512F, else AVX2 with FMA, else scalar.
+    /// The widest kernel this CPU runs: AVX-512F, else AVX2 with FMA, else scalar; on aarch64
+    /// NEON only with `POINTST3R_NEON_MATMUL=1` (see [`Isa::Neon`]).
     pub fn detect() -> Isa {
+        #[cfg(target_arch = "aarch64")]
+        {
+            if std::env::var_os("POINTST3R_NEON_MATMUL").is_some_and(|v| v != "0") {
+                return Isa::Neon;
+            }
+        }
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx512f") {
@@ -224,6 +236,8 @@ impl Isa {
             }
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            // NEON is part of every aarch64 CPU.
+            Isa::Neon => cfg!(target_arch = "aarch64"),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -235,6 +249,7 @@ impl Isa {
             Isa::Scalar => "scalar",
             Isa::Avx2 => "avx2+fma",
             Isa::Avx512 => "avx512f",
+            Isa::Neon => "neon",
         }
     }
 }
@@ -362,6 +377,10 @@ pub fn sgemm(
                         // SAFETY: AVX2 and FMA were detected just above (`available`); the
                         // same bounds as the AVX-512 kernel, checked inside.
                         Isa::Avx2 => unsafe { avx2::kernel(kc, ap, bp, c, tile) },
+                        #[cfg(target_arch = "aarch64")]
+                        // SAFETY: NEON is part of every aarch64 CPU; the same bounds as the
+                        // AVX-512 kernel, checked inside.
+                        Isa::Neon => unsafe { neon::kernel(kc, ap, bp, c, tile) },
                         _ => kernel_scalar(kc, ap, bp, c, tile),
                     }
                 }
@@ -592,6 +611,129 @@ mod avx2 {
     }
 }
 
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::{Tile, MR, NR};
+    use std::arch::aarch64::*;
+
+    /// Rows of the three sub-tiles, as the AVX2 kernel: 5 x 16 columns take 20 of the 32 q
+    /// registers as accumulators, four for the weights and one for the activations.
+    const SPLIT: [(usize, usize); 3] = [(0, 5), (5, 5), (10, 4)];
+
+    /// The 14 x 32 tile of [`super::kernel_scalar`] on NEON: each 5 + 5 + 4 row sub-tile by
+    /// each 16-column half, with the same fused multiply-adds (`vfmaq_f32`) in the same k
+    /// order as the scalar kernel (so bit-identical to it).
+    ///
+    /// # Safety
+    /// NEON (every aarch64 CPU); the bounds are asserted here.
+    #[target_feature(enable = "neon")]
+    pub unsafe fn kernel(kc: usize, ap: &[f32], bp: &[f32], c: &mut [f32], t: Tile) {
+        assert!(ap.len() >= kc * MR && bp.len() >= kc * NR);
+        assert!(t.rows <= MR && t.cols <= NR && t.rows > 0 && t.cols > 0);
+        assert!(t.off + (t.rows - 1) * t.ldc + t.cols <= c.len());
+        assert!(t.bias.is_none_or(|b| b.len() >= NR));
+        for (r0, n) in SPLIT {
+            if r0 >= t.rows {
+                break;
+            }
+            for h in 0..2 {
+                if 16 * h >= t.cols {
+                    break;
+                }
+                // SAFETY: NEON (this function's contract); r0 < rows and the asserts above
+                // bound every offset `sub` forms.
+                unsafe {
+                    match n {
+                        5 => sub::<5>(kc, ap, bp, c, &t, r0, h),
+                        _ => sub::<4>(kc, ap, bp, c, &t, r0, h),
+                    }
+                }
+            }
+        }
+    }
+
+    /// Rows `r0..r0 + R` (those below `t.rows`) by columns `16h..16h + 16` (those below
+    /// `t.cols`) of the tile.
+    ///
+    /// # Safety
+    /// NEON; the bounds `kernel` asserts.
+    #[inline]
+    #[target_feature(enable = "neon")]
+    unsafe fn sub<const R: usize>(
+        kc: usize,
+        ap: &[f32],
+        bp: &[f32],
+        c: &mut [f32],
+        t: &Tile,
+        r0: usize,
+        h: usize,
+    ) {
+        let mut acc = [[vdupq_n_f32(0.0); 4]; R];
+        let a = ap.as_ptr();
+        let b = bp.as_ptr();
+        for kk in 0..kc {
+            // SAFETY (all raw reads): kk < kc, r0 + R <= MR, 16h + 16 <= NR, and ap / bp
+            // hold kc * MR / kc * NR values.
+            let (bv, ar) = unsafe {
+                let bk = b.add(kk * NR + 16 * h);
+                (
+                    [
+                        vld1q_f32(bk),
+                        vld1q_f32(bk.add(4)),
+                        vld1q_f32(bk.add(8)),
+                        vld1q_f32(bk.add(12)),
+                    ],
+                    a.add(kk * MR + r0),
+                )
+            };
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let x = vdupq_n_f32(unsafe { *ar.add(r) });
+                for (q, &bq) in acc_r.iter_mut().zip(&bv) {
+                    // acc + b * x, fused: `x.mul_add(b, acc)` of the scalar kernel.
+                    *q = vfmaq_f32(*q, bq, x);
+                }
+            }
+        }
+        let cols = (t.cols - 16 * h).min(16);
+        let cp = c.as_mut_ptr();
+        for (r, acc_r) in acc.iter().enumerate().take(t.rows - r0) {
+            let row = t.off + (r0 + r) * t.ldc + 16 * h;
+            for (q, &v) in acc_r.iter().enumerate() {
+                let j0 = 4 * q;
+                if j0 >= cols {
+                    break;
+                }
+                let mut v = v;
+                // SAFETY: lanes j0..j0 + n of the row are among its first `cols` elements, in
+                // bounds by `kernel`'s assert; the bias slice holds NR values.
+                unsafe {
+                    let p = cp.add(row + j0);
+                    let n = (cols - j0).min(4);
+                    if n == 4 {
+                        if !t.first {
+                            v = vaddq_f32(v, vld1q_f32(p));
+                        } else if let Some(bias) = t.bias {
+                            v = vaddq_f32(v, vld1q_f32(bias.as_ptr().add(16 * h + j0)));
+                        }
+                        vst1q_f32(p, v);
+                    } else {
+                        let mut lanes = [0f32; 4];
+                        vst1q_f32(lanes.as_mut_ptr(), v);
+                        for (l, &x) in lanes.iter().enumerate().take(n) {
+                            let dst = p.add(l);
+                            *dst = if !t.first {
+                                *dst + x
+                            } else {
+                                x + t.bias.map_or(0.0, |b| b[16 * h + j0 + l])
+                            };
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -640,6 +782,15 @@ mod tests {
             return;
         }
         vector_matches_scalar(Isa::Avx2);
+    }
+
+    /// The NEON kernel against the scalar kernel, bit for bit (aarch64: under QEMU by
+    /// `scripts/test-aarch64.sh`).
+    #[cfg(target_arch = "aarch64")]
+    #[test]
+    fn neon_matches_scalar_kernel() {
+        assert!(Isa::Neon.available());
+        vector_matches_scalar(Isa::Neon);
     }
 
     #[test]
