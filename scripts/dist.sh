@@ -16,14 +16,8 @@
 # executable needs is printed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# A bundle's model.json, the files it lists and its model card (README.md); no pictures.
-copy_bundle() {
-  mkdir -p "$2"
-  local f
-  for f in model.json README.md $(python3 -c 'import json, sys; print(" ".join(json.load(open(sys.argv[1]))["files"]))' "$1/model.json"); do
-    if [ -f "$1/$f" ]; then cp "$1/$f" "$2/"; fi
-  done
-}
+# shellcheck source=scripts/lib.sh
+. scripts/lib.sh
 target="$(rustc -vV | sed -n 's/^host: //p')"
 embed=0
 out=target/archives

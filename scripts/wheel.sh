@@ -13,14 +13,8 @@
 # built by the pinned backend in pyproject.toml (`pip wheel`), as `pip install ./python` builds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# A bundle's model.json, the files it lists and its model card (README.md); no pictures.
-copy_bundle() {
-  mkdir -p "$2"
-  local f
-  for f in model.json README.md $(python3 -c 'import json, sys; print(" ".join(json.load(open(sys.argv[1]))["files"]))' "$1/model.json"); do
-    if [ -f "$1/$f" ]; then cp "$1/$f" "$2/"; fi
-  done
-}
+# shellcheck source=scripts/lib.sh
+. scripts/lib.sh
 out="${1:-target/wheels}"
 python="${PYTHON:-python3}"
 bundles="${POINTST3R_WHEEL_BUNDLES:-pointst3r-small pointst3r-small-fp16 pointst3r-small-int8}"

@@ -493,15 +493,42 @@ mod avx512 {
     }
 }
 
+/// Rows of the three sub-tiles the AVX2 and NEON kernels split an MR = 14 row micro-panel
+/// into: 5 x 16 columns take 10 of AVX2's 16 ymm registers (20 of NEON's 32 q registers) as
+/// accumulators, enough independent chains to cover the FMA latency, beside the weights and
+/// the broadcast activation.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+const SPLIT: [(usize, usize); 3] = [(0, 5), (5, 5), (10, 4)];
+
+/// The sub-tiles (first row, rows, 16-column half) of `t` that hold some of its rows and
+/// columns, after checking the bounds every micro-kernel relies on.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+fn sub_tiles(
+    kc: usize,
+    ap: &[f32],
+    bp: &[f32],
+    c: &[f32],
+    t: &Tile,
+) -> impl Iterator<Item = (usize, usize, usize)> {
+    assert!(ap.len() >= kc * MR && bp.len() >= kc * NR);
+    assert!(t.rows <= MR && t.cols <= NR && t.rows > 0 && t.cols > 0);
+    assert!(t.off + (t.rows - 1) * t.ldc + t.cols <= c.len());
+    assert!(t.bias.is_none_or(|b| b.len() >= NR));
+    let (rows, cols) = (t.rows, t.cols);
+    SPLIT
+        .into_iter()
+        .filter(move |&(r0, _)| r0 < rows)
+        .flat_map(move |(r0, n)| {
+            (0..2)
+                .filter(move |h| 16 * h < cols)
+                .map(move |h| (r0, n, h))
+        })
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Tile, MR, NR};
+    use super::{sub_tiles, Tile, MR, NR};
     use std::arch::x86_64::*;
-
-    /// Rows of the three sub-tiles of an MR = 14 row micro-panel: 5 x 16 takes 10 of the 16
-    /// ymm registers as accumulators (enough independent chains to cover the FMA latency on
-    /// two FMA pipes), two for the weights and one for the broadcast.
-    const SPLIT: [(usize, usize); 3] = [(0, 5), (5, 5), (10, 4)];
 
     /// The 14 x 32 tile of [`super::kernel_scalar`] on AVX2 + FMA: each of its 5 + 5 + 4 row
     /// sub-tiles by each 16-column half, all with the same fused multiply-adds in the same
@@ -511,25 +538,13 @@ mod avx2 {
     /// AVX2 and FMA must be available.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn kernel(kc: usize, ap: &[f32], bp: &[f32], c: &mut [f32], t: Tile) {
-        assert!(ap.len() >= kc * MR && bp.len() >= kc * NR);
-        assert!(t.rows <= MR && t.cols <= NR && t.rows > 0 && t.cols > 0);
-        assert!(t.off + (t.rows - 1) * t.ldc + t.cols <= c.len());
-        assert!(t.bias.is_none_or(|b| b.len() >= NR));
-        for (r0, n) in SPLIT {
-            if r0 >= t.rows {
-                break;
-            }
-            for h in 0..2 {
-                if 16 * h >= t.cols {
-                    break;
-                }
-                // SAFETY: AVX2 + FMA (this function's contract); r0 < rows and the asserts
-                // above bound every offset `sub` forms.
-                unsafe {
-                    match n {
-                        5 => sub::<5>(kc, ap, bp, c, &t, r0, h),
-                        _ => sub::<4>(kc, ap, bp, c, &t, r0, h),
-                    }
+        for (r0, n, h) in sub_tiles(kc, ap, bp, c, &t) {
+            // SAFETY: AVX2 + FMA (this function's contract); r0 < rows and `sub_tiles`
+            // checked the bounds of every offset `sub` forms.
+            unsafe {
+                match n {
+                    5 => sub::<5>(kc, ap, bp, c, &t, r0, h),
+                    _ => sub::<4>(kc, ap, bp, c, &t, r0, h),
                 }
             }
         }
@@ -539,7 +554,7 @@ mod avx2 {
     /// `t.cols`) of the tile.
     ///
     /// # Safety
-    /// AVX2 and FMA; the bounds `kernel` asserts.
+    /// AVX2 and FMA; the bounds `sub_tiles` checks.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn sub<const R: usize>(
@@ -576,7 +591,7 @@ mod avx2 {
         let mask = |n: usize| _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
         let (n0, n1) = (cols.min(8), cols.saturating_sub(8));
         let (m0, m1) = (mask(n0), mask(n1));
-        // SAFETY: the bias slice holds NR values (asserted in `kernel`).
+        // SAFETY: the bias slice holds NR values (checked by `sub_tiles`).
         let bias = t.bias.map(|bv| unsafe {
             let p = bv.as_ptr().add(16 * h);
             (_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8)))
@@ -585,7 +600,7 @@ mod avx2 {
         for (r, acc_r) in acc.iter().enumerate().take(t.rows - r0) {
             // SAFETY: row r0 + r < rows; lanes outside the masks are neither read nor written
             // and the lanes inside are among the first `cols` elements of the row, in bounds
-            // by `kernel`'s assert.
+            // by `sub_tiles`'s check.
             unsafe {
                 let p = cp.add(t.off + (r0 + r) * t.ldc + 16 * h);
                 let (mut v0, mut v1) = (acc_r[0], acc_r[1]);
@@ -613,40 +628,24 @@ mod avx2 {
 
 #[cfg(target_arch = "aarch64")]
 mod neon {
-    use super::{Tile, MR, NR};
+    use super::{sub_tiles, Tile, MR, NR};
     use std::arch::aarch64::*;
 
-    /// Rows of the three sub-tiles, as the AVX2 kernel: 5 x 16 columns take 20 of the 32 q
-    /// registers as accumulators, four for the weights and one for the activations.
-    const SPLIT: [(usize, usize); 3] = [(0, 5), (5, 5), (10, 4)];
-
     /// The 14 x 32 tile of [`super::kernel_scalar`] on NEON: each 5 + 5 + 4 row sub-tile by
-    /// each 16-column half, with the same fused multiply-adds (`vfmaq_f32`) in the same k
-    /// order as the scalar kernel (so bit-identical to it).
+    /// each 16-column half (four 4-lane vectors), with the same fused multiply-adds
+    /// (`vfmaq_f32`) in the same k order as the scalar kernel (so bit-identical to it).
     ///
     /// # Safety
-    /// NEON (every aarch64 CPU); the bounds are asserted here.
+    /// NEON (every aarch64 CPU); the bounds are checked by `sub_tiles`.
     #[target_feature(enable = "neon")]
     pub unsafe fn kernel(kc: usize, ap: &[f32], bp: &[f32], c: &mut [f32], t: Tile) {
-        assert!(ap.len() >= kc * MR && bp.len() >= kc * NR);
-        assert!(t.rows <= MR && t.cols <= NR && t.rows > 0 && t.cols > 0);
-        assert!(t.off + (t.rows - 1) * t.ldc + t.cols <= c.len());
-        assert!(t.bias.is_none_or(|b| b.len() >= NR));
-        for (r0, n) in SPLIT {
-            if r0 >= t.rows {
-                break;
-            }
-            for h in 0..2 {
-                if 16 * h >= t.cols {
-                    break;
-                }
-                // SAFETY: NEON (this function's contract); r0 < rows and the asserts above
-                // bound every offset `sub` forms.
-                unsafe {
-                    match n {
-                        5 => sub::<5>(kc, ap, bp, c, &t, r0, h),
-                        _ => sub::<4>(kc, ap, bp, c, &t, r0, h),
-                    }
+        for (r0, n, h) in sub_tiles(kc, ap, bp, c, &t) {
+            // SAFETY: NEON (this function's contract); r0 < rows and `sub_tiles` checked the
+            // bounds of every offset `sub` forms.
+            unsafe {
+                match n {
+                    5 => sub::<5>(kc, ap, bp, c, &t, r0, h),
+                    _ => sub::<4>(kc, ap, bp, c, &t, r0, h),
                 }
             }
         }
@@ -656,7 +655,7 @@ mod neon {
     /// `t.cols`) of the tile.
     ///
     /// # Safety
-    /// NEON; the bounds `kernel` asserts.
+    /// NEON; the bounds `sub_tiles` checks.
     #[inline]
     #[target_feature(enable = "neon")]
     unsafe fn sub<const R: usize>(
@@ -705,7 +704,7 @@ mod neon {
                 }
                 let mut v = v;
                 // SAFETY: lanes j0..j0 + n of the row are among its first `cols` elements, in
-                // bounds by `kernel`'s assert; the bias slice holds NR values.
+                // bounds by `sub_tiles`'s check; the bias slice holds NR values.
                 unsafe {
                     let p = cp.add(row + j0);
                     let n = (cols - j0).min(4);
