@@ -52,7 +52,7 @@ impl TrackPoint {
         xyz: [f32::NAN; 3],
     };
 
-    /// Whether this point has been computed.
+    /// Whether this point has not been computed (yet).
     pub fn is_pending(&self) -> bool {
         self.x.is_nan()
     }

@@ -228,6 +228,20 @@ impl Matcher {
         })
     }
 
+    /// Queries the matcher has room for.
+    pub fn max_queries(&self) -> usize {
+        self.max_queries
+    }
+
+    /// Makes room for at least `max_queries` queries (allocates only when it grows).
+    pub fn reserve(&mut self, max_queries: usize) {
+        if max_queries > self.max_queries {
+            self.max_queries = max_queries;
+            self.queries.resize(max_queries * self.channels, 0.0);
+            self.results.resize(max_queries * self.k, Match::EMPTY);
+        }
+    }
+
     /// The kernel in use.
     pub fn isa(&self) -> Isa {
         self.isa

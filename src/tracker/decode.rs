@@ -291,6 +291,21 @@ impl LagChains {
         }
     }
 
+    /// Room for `n` queries (new ones start with empty chains).
+    pub fn grow(&mut self, n: usize) {
+        let (k, ring) = (self.k, self.lag + 1);
+        if n > self.len.len() {
+            self.cost.resize(n * 2 * k, f32::INFINITY);
+            self.back.resize(n * ring * k, 0);
+            self.len.resize(n, 0);
+        }
+    }
+
+    /// Empties query `i`'s chain (a slot reused by a new query).
+    pub fn reset(&mut self, i: usize) {
+        self.len[i] = 0;
+    }
+
     /// The lag.
     pub fn lag(&self) -> usize {
         self.lag

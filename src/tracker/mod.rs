@@ -49,6 +49,7 @@ mod batch;
 pub mod decode;
 mod options;
 mod pair;
+mod queries;
 
 use std::ops::Deref;
 use std::sync::Arc;
@@ -88,7 +89,43 @@ pub struct PointTracker {
     pm: PairMatcher,
     /// Fixed-lag state of the forward chains ([`TrackerOptions::lag`]).
     lag: Option<LagChains>,
+    /// Per slot (a column of the track buffer): the query tracked in it, `None` once removed
+    /// ([`PointTracker::remove_queries`]).
+    live: Vec<Option<Query>>,
+    /// Per slot: the first frame its query was tracked in (0 for queries given up front; the
+    /// oldest frame an added query was tracked back to).
+    since: Vec<usize>,
+    /// Removed slots, ascending: [`PointTracker::add_queries`] reuses them first.
+    free: Vec<usize>,
     on_pair: Option<Box<dyn FnMut() + Send>>,
+}
+
+/// Where query point `q` lies in the network's maps (`input`: its size; `frame`: the original
+/// frame's): its network coordinates and the flat index of its (clamped, truncated) pixel. The
+/// error says what is wrong with the point.
+fn place(
+    q: &Query,
+    frame: (u32, u32),
+    input: (u32, u32),
+    shift: f64,
+) -> std::result::Result<((f32, f32), usize), String> {
+    let (fw, fh) = frame;
+    if !(q.x.is_finite() && q.y.is_finite()) {
+        return Err("is not finite".into());
+    }
+    if q.x < 0.0 || q.y < 0.0 || q.x > fw as f32 || q.y > fh as f32 {
+        return Err(format!("is outside the {fw}x{fh} frame"));
+    }
+    let (wi, hi) = (input.0 as usize, input.1 as usize);
+    let (sx, sy) = (
+        f64::from(input.0) / f64::from(fw),
+        f64::from(input.1) / f64::from(fh),
+    );
+    let x = (f64::from(q.x) * sx - shift) as f32;
+    let y = (f64::from(q.y) * sy - shift) as f32;
+    let px = x.clamp(0.0, (wi - 1) as f32).floor() as usize;
+    let py = y.clamp(0.0, (hi - 1) as f32).floor() as usize;
+    Ok(((x, y), py * wi + px))
 }
 
 impl PointTracker {
@@ -144,22 +181,9 @@ impl PointTracker {
         };
         let mut groups: Vec<Group> = Vec::new();
         for (i, q) in queries.iter().enumerate() {
-            if !(q.x.is_finite() && q.y.is_finite()) {
-                return Err(Error::Invalid(format!(
-                    "query {i} (t {}, x {}, y {}) is not finite",
-                    q.t, q.x, q.y
-                )));
-            }
-            if q.x < 0.0 || q.y < 0.0 || q.x > fw as f32 || q.y > fh as f32 {
-                return Err(Error::Invalid(format!(
-                    "query {i} (t {}, x {}, y {}) is outside the {fw}x{fh} frame",
-                    q.t, q.x, q.y
-                )));
-            }
-            let x = (f64::from(q.x) * sx - shift) as f32;
-            let y = (f64::from(q.y) * sy - shift) as f32;
-            let px = x.clamp(0.0, (wi - 1) as f32).floor() as usize;
-            let py = y.clamp(0.0, (hi - 1) as f32).floor() as usize;
+            let (xy, pixel) = place(q, frame_size, (w, h), shift).map_err(|why| {
+                Error::Invalid(format!("query {i} (t {}, x {}, y {}) {why}", q.t, q.x, q.y))
+            })?;
             let g = match groups.iter().position(|g| g.frame == q.t) {
                 Some(g) => g,
                 None => {
@@ -176,8 +200,8 @@ impl PointTracker {
             let g = &mut groups[g];
             g.rows.push(i);
             g.orig.push((q.x, q.y));
-            g.net_xy.push((x, y));
-            g.pixel.push(py * wi + px);
+            g.net_xy.push(xy);
+            g.pixel.push(pixel);
         }
         groups.sort_by_key(|g| g.frame);
         let max_group = groups.iter().map(|g| g.rows.len()).max().unwrap_or(0);
@@ -232,6 +256,9 @@ impl PointTracker {
                 _ => None,
             },
             pm,
+            live: queries.iter().copied().map(Some).collect(),
+            since: vec![0; n],
+            free: Vec::new(),
             on_pair: None,
         })
     }
@@ -380,12 +407,10 @@ impl PointTracker {
         if self.lag.is_some() {
             self.advance_lag(first, last);
         }
-        // Once every query frame has arrived, no pair will read another frame's tokens again,
-        // nor write into a frame older than the newest.
-        if self.groups.iter().all(|g| g.frame < last) {
-            let groups = &self.groups;
-            self.tokens
-                .retain(|(t, _)| groups.binary_search_by_key(t, |g| g.frame).is_ok());
+        // Once every query frame has arrived, no pair will read another frame's tokens again
+        // (but those a query added later may: TrackerOptions::lookback), nor write into a frame
+        // older than the newest.
+        if self.prune_tokens() {
             if let Some(k) = self.opts.history {
                 let k = k.max(1);
                 if last - self.base >= 2 * k {
@@ -399,6 +424,24 @@ impl PointTracker {
             }
         }
         Ok(())
+    }
+
+    /// Once every query frame has arrived, drops the tokens no pair will read again: all but
+    /// the query frames' and the newest `lookback + 1` frames'. Returns whether every query
+    /// frame has arrived.
+    fn prune_tokens(&mut self) -> bool {
+        let last = self.frames;
+        if !self.groups.iter().all(|g| g.frame < last) {
+            return false;
+        }
+        let from = self
+            .opts
+            .lookback
+            .map_or(usize::MAX, |l| last.saturating_sub(l + 1));
+        let groups = &self.groups;
+        self.tokens
+            .retain(|(t, _)| *t >= from || groups.binary_search_by_key(t, |g| g.frame).is_ok());
+        true
     }
 
     fn run_pairs(&mut self, work: &[(usize, usize)]) -> Result<()> {
@@ -605,6 +648,7 @@ impl PointTracker {
         lag_frames(
             &mut lag,
             &self.groups,
+            &self.since,
             &self.cands,
             &mut self.points,
             Layout {
@@ -652,6 +696,7 @@ impl PointTracker {
             lag_frames(
                 &mut chains,
                 &self.groups,
+                &self.since,
                 &self.cands,
                 &mut points,
                 layout,
@@ -681,40 +726,49 @@ impl PointTracker {
     /// Replaces every query's per-frame argmax with the Viterbi path through its candidates,
     /// forward and backward from its query frame (visibility stays the head's call).
     fn decode_viterbi(&self, p: &ViterbiParams, points: &mut [TrackPoint]) {
-        let (n, kk, stride, frames) = (self.n, p.k, self.pm.k, self.frames);
-        let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
         let mut scratch = ChainScratch::default();
-        let mut chain: Vec<&[Candidate]> = Vec::with_capacity(frames);
-        let mut visible = Vec::with_capacity(frames);
-        let mut ts = Vec::with_capacity(frames);
-        let mut pick = vec![0usize; frames];
         for g in &self.groups {
             for (&i, &start) in g.rows.iter().zip(&g.orig) {
-                for forward in [true, false] {
-                    ts.clear();
-                    if forward {
-                        ts.extend(g.frame + 1..frames);
-                    } else {
-                        ts.extend((0..g.frame).rev());
-                    }
-                    chain.clear();
-                    visible.clear();
-                    for &t in &ts {
-                        let at = (t * n + i) * stride;
-                        chain.push(&self.cands[at..at + kk]);
-                        visible.push(points[t * n + i].visible);
-                    }
-                    let pick = &mut pick[..ts.len()];
-                    viterbi_chain(start, &chain, &visible, p, scale, &mut scratch, pick);
-                    for (&t, &j) in ts.iter().zip(pick.iter()) {
-                        let c = self.cands[(t * n + i) * stride + j];
-                        let pt = &mut points[t * n + i];
-                        pt.x = c.x;
-                        pt.y = c.y;
-                        pt.score = c.score;
-                        pt.xyz = c.xyz;
-                    }
-                }
+                self.viterbi_query(g.frame, i, start, self.frames, p, points, &mut scratch);
+            }
+        }
+    }
+
+    /// [`PointTracker::decode_viterbi`] for the query in slot `i` (query frame `q`, point
+    /// `start`), over the frames it was tracked in before frame `end`.
+    #[allow(clippy::too_many_arguments)]
+    fn viterbi_query(
+        &self,
+        q: usize,
+        i: usize,
+        start: (f32, f32),
+        end: usize,
+        p: &ViterbiParams,
+        points: &mut [TrackPoint],
+        scratch: &mut ChainScratch,
+    ) {
+        let at = Layout {
+            n: self.n,
+            stride: self.pm.k,
+            base: self.base,
+        };
+        let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
+        let lo = self.since[i].max(self.base);
+        for forward in [true, false] {
+            let ts: Vec<usize> = if forward {
+                (q + 1..end).collect()
+            } else {
+                (lo..q).rev().collect()
+            };
+            let chain: Vec<&[Candidate]> = ts
+                .iter()
+                .map(|&t| &self.cands[at.cands(t, i)..at.cands(t, i) + p.k])
+                .collect();
+            let visible: Vec<bool> = ts.iter().map(|&t| points[at.point(t, i)].visible).collect();
+            let mut pick = vec![0usize; ts.len()];
+            viterbi_chain(start, &chain, &visible, p, scale, scratch, &mut pick);
+            for (&t, &j) in ts.iter().zip(&pick) {
+                set_pick(&mut points[at.point(t, i)], &self.cands[at.cands(t, i) + j]);
             }
         }
     }
@@ -754,6 +808,7 @@ fn set_pick(pt: &mut TrackPoint, c: &Candidate) {
 fn lag_frames(
     lag: &mut LagChains,
     groups: &[Group],
+    since: &[usize],
     cands: &[Candidate],
     points: &mut [TrackPoint],
     at: Layout,
@@ -769,20 +824,8 @@ fn lag_frames(
             continue;
         }
         if q >= first && q > at.base {
-            let ts: Vec<usize> = (at.base..q).rev().collect();
-            let mut scratch = ChainScratch::default();
-            let mut pick = vec![0usize; ts.len()];
             for (&i, &start) in g.rows.iter().zip(&g.orig) {
-                let chain: Vec<&[Candidate]> = ts
-                    .iter()
-                    .map(|&t| &cands[at.cands(t, i)..at.cands(t, i) + k])
-                    .collect();
-                let visible: Vec<bool> =
-                    ts.iter().map(|&t| points[at.point(t, i)].visible).collect();
-                viterbi_chain(start, &chain, &visible, p, scale, &mut scratch, &mut pick);
-                for (&t, &j) in ts.iter().zip(&pick) {
-                    set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
-                }
+                backward_chain(cands, points, at, (q, i, start), since[i], p, scale);
             }
         }
         for (&i, &start) in g.rows.iter().zip(&g.orig) {
@@ -806,6 +849,38 @@ fn lag_frames(
     }
 }
 
+/// The offline backward chain of the query in slot `i` (query frame `q`, point `start`) from
+/// frame `q - 1` down to frame `since` (or the oldest kept), written into `points`.
+fn backward_chain(
+    cands: &[Candidate],
+    points: &mut [TrackPoint],
+    at: Layout,
+    (q, i, start): (usize, usize, (f32, f32)),
+    since: usize,
+    p: &ViterbiParams,
+    scale: f32,
+) {
+    let ts: Vec<usize> = (since.max(at.base)..q).rev().collect();
+    let chain: Vec<&[Candidate]> = ts
+        .iter()
+        .map(|&t| &cands[at.cands(t, i)..at.cands(t, i) + p.k])
+        .collect();
+    let visible: Vec<bool> = ts.iter().map(|&t| points[at.point(t, i)].visible).collect();
+    let mut pick = vec![0usize; ts.len()];
+    viterbi_chain(
+        start,
+        &chain,
+        &visible,
+        p,
+        scale,
+        &mut ChainScratch::default(),
+        &mut pick,
+    );
+    for (&t, &j) in ts.iter().zip(&pick) {
+        set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
+    }
+}
+
 /// The end of a stream: each forward chain's frames not final yet (its last `lag`) from a
 /// backtrack from its last frame.
 fn lag_tail(
@@ -815,17 +890,29 @@ fn lag_tail(
     points: &mut [TrackPoint],
     at: Layout,
 ) {
-    let mut picks = vec![0usize; lag.lag() + 1];
     for g in groups {
         for &i in &g.rows {
-            let len = lag.len(i);
-            let count = len.min(lag.lag());
-            lag.backtrack(i, count, &mut picks);
-            for (m, &j) in picks[..count].iter().enumerate() {
-                let t = g.frame + 1 + len - count + m;
-                set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
-            }
+            lag_tail_query(lag, g.frame, i, cands, points, at);
         }
+    }
+}
+
+/// [`lag_tail`] for the query in slot `i` (query frame `q`).
+fn lag_tail_query(
+    lag: &LagChains,
+    q: usize,
+    i: usize,
+    cands: &[Candidate],
+    points: &mut [TrackPoint],
+    at: Layout,
+) {
+    let mut picks = vec![0usize; lag.lag() + 1];
+    let len = lag.len(i);
+    let count = len.min(lag.lag());
+    lag.backtrack(i, count, &mut picks);
+    for (m, &j) in picks[..count].iter().enumerate() {
+        let t = q + 1 + len - count + m;
+        set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
     }
 }
 

@@ -33,6 +33,13 @@ pub struct TrackerOptions {
     /// offline path, decoded by [`PointTracker::tracks`](super::PointTracker::tracks) over the
     /// whole video (needs `history: None`).
     pub lag: Option<usize>,
+    /// Queries added while streaming ([`PointTracker::add_queries`](super::PointTracker::add_queries)):
+    /// `Some(l)` keeps the encoder tokens of the newest frame and of the `l` frames before it
+    /// (196 KB a frame for the small model), so a query added at the newest frame is tracked
+    /// back through up to `l` earlier frames (those whose points are still kept) and forward as
+    /// frames arrive. `None` keeps only what the queries given up front need; adding a query
+    /// is then refused once the newest frame's tokens are gone.
+    pub lookback: Option<usize>,
 }
 
 /// How a point of the original frame maps to the network's input (`W x H` to `W_in x H_in`)
@@ -61,6 +68,7 @@ impl Default for TrackerOptions {
             convention: PixelConvention::Raster,
             decode: Decode::Argmax,
             lag: None,
+            lookback: None,
         }
     }
 }
