@@ -18,7 +18,8 @@
 typedef struct Pt3Model Pt3Model;
 
 /**
- * A tracker: a fixed set of queries followed through frames pushed one at a time (opaque).
+ * A tracker: queries followed through frames pushed one at a time (opaque); queries can be
+ * added and removed between frames.
  */
 typedef struct Pt3Tracker Pt3Tracker;
 
@@ -159,7 +160,9 @@ void pt3_model_free(struct Pt3Model *model);
  * Creates a tracker for frames of `width` x `height` pixels.
  *
  * `queries`: `n_queries` rows of 3 floats (t, x, y): the frame index the query starts in and
- * the point in raster pixels of that frame (0 <= x <= width, 0 <= y <= height). `threads`:
+ * the point in raster pixels of that frame (0 <= x <= width, 0 <= y <= height); `n_queries`
+ * may be 0 (`queries` then NULL) for a stream whose queries come later
+ * ([`pt3_tracker_add_queries`]). `threads`:
  * pairs decoded at once (0 = the number of cores). `three_d` non-zero fills each point's xyz
  * (the model must have been opened with 3D). On success `*out` holds the tracker; free it
  * with [`pt3_tracker_free`].
@@ -238,12 +241,52 @@ Pt3Status pt3_tracker_points(const struct Pt3Tracker *tracker,
 Pt3Status pt3_tracker_set_history(struct Pt3Tracker *tracker, size_t frames);
 
 /**
+ * Lets [`pt3_tracker_add_queries`] start points while streaming: `frames >= 0` keeps the
+ * encoder tokens of the newest frame and the `frames` before it (about 196 KB a frame for the
+ * small model), so an added query is tracked back through up to `frames` earlier frames;
+ * `frames < 0` (the default) keeps only what the tracker's queries need. Takes effect from
+ * now on (tokens already dropped stay dropped): call it before pushing frames.
+ */
+Pt3Status pt3_tracker_set_lookback(struct Pt3Tracker *tracker, int32_t frames);
+
+/**
+ * Adds `n_points` queries at the points `xy` (`2 * n_points` floats: x, y in raster pixels of
+ * the original frame) of the newest frame pushed (of frame 0 before any), tracked back
+ * through the lookback ([`pt3_tracker_set_lookback`]) at once and forward from the next
+ * frame. Writes each one's slot (its index in [`pt3_tracker_points`]'s output; removed
+ * queries' slots are reused first) to `slots`, which has room for `n_points`. Nothing changes
+ * on an error (a point not finite or outside the frame; no lookback once the newest frame's
+ * tokens are gone).
+ */
+Pt3Status pt3_tracker_add_queries(struct Pt3Tracker *tracker,
+                                  const float *xy,
+                                  size_t n_points,
+                                  size_t *slots);
+
+/**
+ * Stops tracking the queries in the `n_slots` slots `slots`: from the next frame their points
+ * read as NaN until the slot is reused by [`pt3_tracker_add_queries`] (with the Viterbi
+ * decoder their points so far are decoded now). Nothing changes on an error (a slot holding
+ * no live query, or given twice).
+ */
+Pt3Status pt3_tracker_remove_queries(struct Pt3Tracker *tracker,
+                                     const size_t *slots,
+                                     size_t n_slots);
+
+/**
+ * Writes the query in `slot` as (t, x, y) to `out` (3 floats); [`PT3_ERR_INVALID`] when the
+ * slot holds no live query (removed, or past [`pt3_tracker_num_queries`]).
+ */
+Pt3Status pt3_tracker_query(const struct Pt3Tracker *tracker, size_t slot, float *out);
+
+/**
  * Frames pushed so far (0 for a null tracker).
  */
 size_t pt3_tracker_num_frames(const struct Pt3Tracker *tracker);
 
 /**
- * Number of queries (0 for a null tracker).
+ * Number of query slots: the queries given to [`pt3_tracker_new`] and those added, a removed
+ * query's slot counting until it is reused (0 for a null tracker).
  */
 size_t pt3_tracker_num_queries(const struct Pt3Tracker *tracker);
 

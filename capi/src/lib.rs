@@ -49,7 +49,8 @@ pub struct Pt3Model {
     net: Arc<Network>,
 }
 
-/// A tracker: a fixed set of queries followed through frames pushed one at a time (opaque).
+/// A tracker: queries followed through frames pushed one at a time (opaque); queries can be
+/// added and removed between frames.
 pub struct Pt3Tracker {
     tracker: PointTracker,
     size: (u32, u32),
@@ -246,7 +247,9 @@ pub unsafe extern "C" fn pt3_model_free(model: *mut Pt3Model) {
 /// Creates a tracker for frames of `width` x `height` pixels.
 ///
 /// `queries`: `n_queries` rows of 3 floats (t, x, y): the frame index the query starts in and
-/// the point in raster pixels of that frame (0 <= x <= width, 0 <= y <= height). `threads`:
+/// the point in raster pixels of that frame (0 <= x <= width, 0 <= y <= height); `n_queries`
+/// may be 0 (`queries` then NULL) for a stream whose queries come later
+/// ([`pt3_tracker_add_queries`]). `threads`:
 /// pairs decoded at once (0 = the number of cores). `three_d` non-zero fills each point's xyz
 /// (the model must have been opened with 3D). On success `*out` holds the tracker; free it
 /// with [`pt3_tracker_free`].
@@ -298,18 +301,19 @@ unsafe fn tracker_new(
         unsafe { *out = std::ptr::null_mut() };
         // SAFETY: a handle from pt3_model_open or null.
         let m = unsafe { model.as_ref() }.ok_or_else(|| null("model"))?;
-        if n_queries == 0 {
-            return Err(invalid("n_queries is 0: give at least one query"));
-        }
-        if queries.is_null() {
+        if n_queries > 0 && queries.is_null() {
             return Err(null("queries"));
         }
         let len = n_queries
             .checked_mul(3)
             .filter(|&l| l <= isize::MAX as usize / 4)
             .ok_or_else(|| invalid(format!("n_queries {n_queries} is too large")))?;
-        // SAFETY: non-null, `n_queries * 3` floats (the header's contract); length checked.
-        let rows = unsafe { std::slice::from_raw_parts(queries, len) };
+        let rows = if n_queries == 0 {
+            &[][..]
+        } else {
+            // SAFETY: non-null, `n_queries * 3` floats (the header's contract); length checked.
+            unsafe { std::slice::from_raw_parts(queries, len) }
+        };
         let mut q = Vec::with_capacity(n_queries);
         for (i, r) in rows.chunks_exact(3).enumerate() {
             let t = r[0];
@@ -584,6 +588,119 @@ pub unsafe extern "C" fn pt3_tracker_set_history(
     })
 }
 
+/// Lets [`pt3_tracker_add_queries`] start points while streaming: `frames >= 0` keeps the
+/// encoder tokens of the newest frame and the `frames` before it (about 196 KB a frame for the
+/// small model), so an added query is tracked back through up to `frames` earlier frames;
+/// `frames < 0` (the default) keeps only what the tracker's queries need. Takes effect from
+/// now on (tokens already dropped stay dropped): call it before pushing frames.
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_set_lookback(
+    tracker: *mut Pt3Tracker,
+    frames: i32,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null.
+        let t = unsafe { tracker.as_mut() }.ok_or_else(|| null("tracker"))?;
+        t.tracker.set_lookback(usize::try_from(frames).ok());
+        Ok(())
+    })
+}
+
+/// Adds `n_points` queries at the points `xy` (`2 * n_points` floats: x, y in raster pixels of
+/// the original frame) of the newest frame pushed (of frame 0 before any), tracked back
+/// through the lookback ([`pt3_tracker_set_lookback`]) at once and forward from the next
+/// frame. Writes each one's slot (its index in [`pt3_tracker_points`]'s output; removed
+/// queries' slots are reused first) to `slots`, which has room for `n_points`. Nothing changes
+/// on an error (a point not finite or outside the frame; no lookback once the newest frame's
+/// tokens are gone).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_add_queries(
+    tracker: *mut Pt3Tracker,
+    xy: *const f32,
+    n_points: usize,
+    slots: *mut usize,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null.
+        let t = unsafe { tracker.as_mut() }.ok_or_else(|| null("tracker"))?;
+        if n_points == 0 {
+            return Ok(());
+        }
+        if xy.is_null() {
+            return Err(null("xy"));
+        }
+        if slots.is_null() {
+            return Err(null("slots"));
+        }
+        let len = n_points
+            .checked_mul(2)
+            .filter(|&l| l <= isize::MAX as usize / 4)
+            .ok_or_else(|| invalid(format!("n_points {n_points} is too large")))?;
+        // SAFETY: non-null, `2 * n_points` floats (the header's contract); length checked.
+        let xy = unsafe { std::slice::from_raw_parts(xy, len) };
+        let points: Vec<(f32, f32)> = xy.chunks_exact(2).map(|p| (p[0], p[1])).collect();
+        let got = t.tracker.add_queries(&points)?;
+        t.decoded = None;
+        // SAFETY: non-null with room for `n_points` slots (the header's contract).
+        unsafe { std::slice::from_raw_parts_mut(slots, n_points) }.copy_from_slice(&got);
+        Ok(())
+    })
+}
+
+/// Stops tracking the queries in the `n_slots` slots `slots`: from the next frame their points
+/// read as NaN until the slot is reused by [`pt3_tracker_add_queries`] (with the Viterbi
+/// decoder their points so far are decoded now). Nothing changes on an error (a slot holding
+/// no live query, or given twice).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_remove_queries(
+    tracker: *mut Pt3Tracker,
+    slots: *const usize,
+    n_slots: usize,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null.
+        let t = unsafe { tracker.as_mut() }.ok_or_else(|| null("tracker"))?;
+        if n_slots == 0 {
+            return Ok(());
+        }
+        if slots.is_null() {
+            return Err(null("slots"));
+        }
+        if n_slots > isize::MAX as usize / 8 {
+            return Err(invalid(format!("n_slots {n_slots} is too large")));
+        }
+        // SAFETY: non-null, `n_slots` values (the header's contract); length checked.
+        let s = unsafe { std::slice::from_raw_parts(slots, n_slots) };
+        t.tracker.remove_queries(s)?;
+        t.decoded = None;
+        Ok(())
+    })
+}
+
+/// Writes the query in `slot` as (t, x, y) to `out` (3 floats); [`PT3_ERR_INVALID`] when the
+/// slot holds no live query (removed, or past [`pt3_tracker_num_queries`]).
+#[no_mangle]
+pub unsafe extern "C" fn pt3_tracker_query(
+    tracker: *const Pt3Tracker,
+    slot: usize,
+    out: *mut f32,
+) -> Pt3Status {
+    guard(|| {
+        // SAFETY: a handle from pt3_tracker_new or null.
+        let t = unsafe { tracker.as_ref() }.ok_or_else(|| null("tracker"))?;
+        let q = t
+            .tracker
+            .query(slot)
+            .ok_or_else(|| invalid(format!("slot {slot} holds no live query")))?;
+        if out.is_null() {
+            return Err(null("out"));
+        }
+        // SAFETY: non-null with room for 3 floats (the header's contract).
+        unsafe { std::slice::from_raw_parts_mut(out, 3) }.copy_from_slice(&[q.t as f32, q.x, q.y]);
+        Ok(())
+    })
+}
+
 /// Frames pushed so far (0 for a null tracker).
 #[no_mangle]
 pub unsafe extern "C" fn pt3_tracker_num_frames(tracker: *const Pt3Tracker) -> usize {
@@ -591,7 +708,8 @@ pub unsafe extern "C" fn pt3_tracker_num_frames(tracker: *const Pt3Tracker) -> u
     unsafe { tracker.as_ref() }.map_or(0, |t| t.tracker.num_frames())
 }
 
-/// Number of queries (0 for a null tracker).
+/// Number of query slots: the queries given to [`pt3_tracker_new`] and those added, a removed
+/// query's slot counting until it is reused (0 for a null tracker).
 #[no_mangle]
 pub unsafe extern "C" fn pt3_tracker_num_queries(tracker: *const Pt3Tracker) -> usize {
     // SAFETY: a handle from pt3_tracker_new or null.

@@ -190,10 +190,16 @@ fn padded_rows_equal_packed_rows_and_bad_calls_are_refused() {
             assert!(last().contains(msg), "{msg}: {}", last());
             assert!(t.is_null());
         }
+        // No queries: a stream to add them to later.
         assert_eq!(
-            pt3_tracker_new(model, w, h, q.as_ptr(), 0, 0, 0, &mut t),
-            PT3_ERR_INVALID
+            pt3_tracker_new(model, w, h, null(), 0, 0, 0, &mut t),
+            PT3_OK,
+            "{}",
+            last()
         );
+        assert_eq!(pt3_tracker_num_queries(t), 0);
+        pt3_tracker_free(t);
+        t = null_mut();
         assert_eq!(
             pt3_tracker_new(model, 0, h, q.as_ptr(), 1, 0, 0, &mut t),
             PT3_ERR_INVALID
@@ -355,5 +361,118 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
         pt3_tracker_free(other);
         pt3_tracker_free(t);
         pt3_model_free(model);
+    }
+}
+
+#[test]
+fn queries_added_and_removed_while_streaming() {
+    let frames: Vec<_> = (0..4).map(frame).collect();
+    let (w, h) = (frames[0].1, frames[0].2);
+    // SAFETY: every pointer below is valid for what the header says each call reads/writes.
+    unsafe {
+        let mut model = null_mut();
+        assert_eq!(
+            pt3_model_open(null(), null(), 0, &mut model),
+            PT3_OK,
+            "{}",
+            last()
+        );
+        let (mut s, mut batch) = (null_mut(), null_mut());
+        let q0 = [0.0f32, 489.6, 93.1];
+        assert_eq!(
+            pt3_tracker_new(model, w, h, q0.as_ptr(), 1, 2, 0, &mut s),
+            PT3_OK
+        );
+        // The same points given up front as queries of frame 2.
+        let qb = [0.0f32, 489.6, 93.1, 2.0, 120.0, 100.0, 2.0, 300.5, 250.0];
+        assert_eq!(
+            pt3_tracker_new(model, w, h, qb.as_ptr(), 3, 2, 0, &mut batch),
+            PT3_OK
+        );
+        pt3_model_free(model);
+        assert_eq!(pt3_tracker_set_lookback(s, 1), PT3_OK);
+        let added = [120.0f32, 100.0, 300.5, 250.0];
+        let mut slots = [usize::MAX; 2];
+        for (t, (rgb, _, _)) in frames.iter().enumerate() {
+            for tr in [s, batch] {
+                assert_eq!(
+                    pt3_tracker_push_frame(tr, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
+                    PT3_OK,
+                    "{}",
+                    last()
+                );
+            }
+            if t == 2 {
+                assert_eq!(
+                    pt3_tracker_add_queries(s, added.as_ptr(), 2, slots.as_mut_ptr()),
+                    PT3_OK,
+                    "{}",
+                    last()
+                );
+                assert_eq!(slots, [1, 2]);
+                let mut q = [0.0f32; 3];
+                assert_eq!(pt3_tracker_query(s, 2, q.as_mut_ptr()), PT3_OK);
+                assert_eq!(q, [2.0, 300.5, 250.0]);
+            }
+        }
+        // Frames 1.. (the lookback) as the batch tracker's; frame 0 NaN.
+        let (mut a, mut b) = ([NAN_POINT; 3], [NAN_POINT; 3]);
+        for t in 0..4 {
+            assert_eq!(
+                pt3_tracker_points(s, t, a.as_mut_ptr(), 3),
+                PT3_OK,
+                "{}",
+                last()
+            );
+            assert_eq!(pt3_tracker_points(batch, t, b.as_mut_ptr(), 3), PT3_OK);
+            for (i, (p, r)) in a.iter().zip(&b).enumerate() {
+                if i > 0 && t == 0 {
+                    assert!(p.x.is_nan() && p.visible == 0, "slot {i} frame 0: {p:?}");
+                } else {
+                    assert_eq!(
+                        (p.x, p.y, p.visible, p.score),
+                        (r.x, r.y, r.visible, r.score)
+                    );
+                }
+            }
+        }
+        // Removal frees the slot for the next query; bad calls change nothing.
+        let gone = [0usize];
+        assert_eq!(pt3_tracker_remove_queries(s, gone.as_ptr(), 1), PT3_OK);
+        assert_eq!(
+            pt3_tracker_remove_queries(s, gone.as_ptr(), 1),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("slot 0 holds no live query"), "{}", last());
+        let mut q = [0.0f32; 3];
+        assert_eq!(pt3_tracker_query(s, 0, q.as_mut_ptr()), PT3_ERR_INVALID);
+        let twice = [1usize, 1];
+        assert_eq!(
+            pt3_tracker_remove_queries(s, twice.as_ptr(), 2),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("twice"), "{}", last());
+        let bad = [f32::NAN, 1.0];
+        let mut one = [usize::MAX];
+        assert_eq!(
+            pt3_tracker_add_queries(s, bad.as_ptr(), 1, one.as_mut_ptr()),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("not finite"), "{}", last());
+        assert_eq!(
+            pt3_tracker_add_queries(s, null(), 1, one.as_mut_ptr()),
+            PT3_ERR_NULL
+        );
+        assert_eq!(
+            pt3_tracker_add_queries(s, added.as_ptr(), 1, null_mut()),
+            PT3_ERR_NULL
+        );
+        assert_eq!(
+            pt3_tracker_add_queries(s, added.as_ptr(), 1, one.as_mut_ptr()),
+            PT3_OK
+        );
+        assert_eq!((one[0], pt3_tracker_num_queries(s)), (0, 3));
+        pt3_tracker_free(s);
+        pt3_tracker_free(batch);
     }
 }

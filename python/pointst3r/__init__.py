@@ -194,11 +194,36 @@ class Tracker:
         tracks = tracks / np.array([w, h], dtype=np.float32)
         return tracks.astype(np.float32), ~visible
 
-    def start(self, queries, history=None) -> None:
+    def start(self, queries, history=None, lookback=None) -> None:
         """Starts a stream for `queries` ([N, 3] of (t, x, y)); a stream in progress ends.
         `history`: frames of points kept once every query frame has arrived (None: all, so
-        `result` can return them; a number keeps memory flat on endless streams)."""
-        self._t.start(_queries(queries), history)
+        `result` can return them; a number keeps memory flat on endless streams).
+        `lookback`: lets `add_queries` start points while streaming, each tracked back through
+        up to that many earlier frames (their encoder tokens are kept: about 196 KB a frame
+        for the small model); with a lookback `queries` may have no rows."""
+        self._t.start(_queries(queries), history, lookback)
+
+    def add_queries(self, points):
+        """Adds queries at `points` ([M, 2] of (x, y), raster pixels) of the newest frame
+        pushed: tracked back through the stream's `lookback` frames at once, and forward from
+        the next frame. Returns their slots (list of M ints): the row of each in
+        `push_frame`'s and `result`'s arrays, reusing removed queries' slots first."""
+        p = np.asarray(points)
+        if p.ndim != 2 or p.shape[1] != 2:
+            raise ValueError(f"points: shape {p.shape}, expected [M, 2] rows of (x, y)")
+        return self._t.add_queries(np.ascontiguousarray(p, dtype=np.float32))
+
+    def remove_queries(self, slots) -> None:
+        """Stops tracking the queries in `slots` (ints from `add_queries`, or the rows of the
+        queries given to `start`). From the next frame their rows read NaN until the slot is
+        reused; with the Viterbi decoder their points so far are decoded now."""
+        self._t.remove_queries([int(s) for s in slots])
+
+    @property
+    def stream_queries(self) -> np.ndarray:
+        """The query (t, x, y) in each slot of the stream ([N, 3] float32; NaN rows for
+        removed queries)."""
+        return np.array(self._t.stream_queries(), dtype=np.float32).reshape(-1, 3)
 
     def push_frame(self, frame):
         """Pushes the stream's next frame (uint8 [H, W, 3], all of one size). Returns its points:

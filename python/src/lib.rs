@@ -152,6 +152,7 @@ fn frame_views(slice: &[u8], t: usize, h: usize, w: usize) -> Vec<FrameView<'_>>
 struct Stream {
     queries: Vec<Query>,
     history: Option<usize>,
+    lookback: Option<usize>,
     tracker: Option<PointTracker>,
 }
 
@@ -305,18 +306,88 @@ impl Tracker {
         Arrays::new(q.len(), t, |i, j| tracks.get(i, j), three_d).into_py(py, false)
     }
 
-    /// Streaming: starts a new stream of frames for `queries` (float32 [N, 3] of (t, x, y)),
-    /// replacing any stream in progress; `history`: frames of points kept once every query
-    /// frame has arrived (None: all).
-    #[pyo3(signature = (queries, history=None))]
-    fn start(&self, queries: PyReadonlyArray2<f32>, history: Option<usize>) -> PyResult<()> {
-        let q = self::queries(&queries, None)?;
+    /// Streaming: starts a new stream of frames for `queries` (float32 [N, 3] of (t, x, y);
+    /// no rows with a `lookback`, to add them later), replacing any stream in progress;
+    /// `history`: frames of points kept once every query frame has arrived (None: all);
+    /// `lookback`: frames a query added with `add_queries` is tracked back through (None: it
+    /// cannot be added once the newest frame's tokens are dropped).
+    #[pyo3(signature = (queries, history=None, lookback=None))]
+    fn start(
+        &self,
+        queries: PyReadonlyArray2<f32>,
+        history: Option<usize>,
+        lookback: Option<usize>,
+    ) -> PyResult<()> {
+        let q = if queries.as_array().nrows() == 0 && lookback.is_some() {
+            Vec::new()
+        } else {
+            self::queries(&queries, None)?
+        };
         *self.stream.lock().map_err(|_| poisoned())? = Some(Stream {
             queries: q,
             history,
+            lookback,
             tracker: None,
         });
         Ok(())
+    }
+
+    /// Streaming: adds queries at points (float32 [M, 2] of (x, y)) of the newest frame
+    /// pushed; returns their slots (indices into push_frame's rows), freed slots first.
+    fn add_queries(&self, py: Python<'_>, points: PyReadonlyArray2<f32>) -> PyResult<Vec<usize>> {
+        let a = points.as_array();
+        if a.ncols() != 2 {
+            return Err(PyValueError::new_err(format!(
+                "points: shape {:?}, expected [M, 2] rows of (x, y)",
+                a.shape()
+            )));
+        }
+        let xy: Vec<(f32, f32)> = a.outer_iter().map(|r| (r[0], r[1])).collect();
+        let mut guard = self.stream.lock().map_err(|_| poisoned())?;
+        let stream = guard
+            .as_mut()
+            .ok_or_else(|| PyRuntimeError::new_err("no stream: call start(queries) first"))?;
+        let tracker = stream.tracker.as_mut().ok_or_else(|| {
+            PyRuntimeError::new_err(
+                "add_queries needs a frame pushed first (queries of the first frame go to start)",
+            )
+        })?;
+        py.detach(|| tracker.add_queries(&xy)).map_err(py_err)
+    }
+
+    /// Streaming: stops tracking the queries in `slots` (their slots are reused by later
+    /// add_queries; their points so far stay in result() until then).
+    fn remove_queries(&self, slots: Vec<usize>) -> PyResult<()> {
+        let mut guard = self.stream.lock().map_err(|_| poisoned())?;
+        let stream = guard
+            .as_mut()
+            .ok_or_else(|| PyRuntimeError::new_err("no stream: call start(queries) first"))?;
+        let tracker = stream
+            .tracker
+            .as_mut()
+            .ok_or_else(|| PyRuntimeError::new_err("remove_queries needs a frame pushed first"))?;
+        tracker.remove_queries(&slots).map_err(py_err)
+    }
+
+    /// Streaming: the query (t, x, y) in each slot, NaN rows for removed ones.
+    fn stream_queries(&self) -> PyResult<Vec<(f32, f32, f32)>> {
+        let guard = self.stream.lock().map_err(|_| poisoned())?;
+        let stream = guard
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("no stream: call start(queries) first"))?;
+        Ok(match &stream.tracker {
+            Some(tr) => (0..tr.num_queries())
+                .map(|s| {
+                    tr.query(s)
+                        .map_or((f32::NAN, f32::NAN, f32::NAN), |q| (q.t as f32, q.x, q.y))
+                })
+                .collect(),
+            None => stream
+                .queries
+                .iter()
+                .map(|q| (q.t as f32, q.x, q.y))
+                .collect(),
+        })
     }
 
     /// Streaming: pushes the next frame (contiguous uint8 [H, W, 3]); returns its points
@@ -336,6 +407,7 @@ impl Tracker {
         let net = self.model.network_arc();
         let opts = TrackerOptions {
             history: stream.history,
+            lookback: stream.lookback,
             ..*self.model.options()
         };
         let points = py

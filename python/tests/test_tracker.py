@@ -95,6 +95,56 @@ def test_streaming_equals_batch(tracker, clip_frames, clip_queries):
         tracker.result()
 
 
+def test_streaming_add_and_remove_queries(tracker, clip_frames, clip_queries):
+    video, _ = clip_frames
+    first = clip_queries[:4].copy()
+    first[:, 0] = 0
+    added = np.array([[100.0, 80.0], [300.0, 200.0], [420.0, 330.0]], dtype=np.float32)
+    batch_first = tracker.track(video, first)
+    later = np.concatenate([np.full((3, 1), 3, np.float32), added], axis=1)
+    batch_added = tracker.track(video, later)
+    tracker.start(first, lookback=2)
+    for t, frame in enumerate(video):
+        xy, vis, _ = tracker.push_frame(frame)
+        if t == 3:
+            # Tracked back through frames 1 and 2 at once, forward from here.
+            assert tracker.add_queries(added) == [4, 5, 6]
+            assert tracker.stream_queries[5].tolist() == [3.0, 300.0, 200.0]
+        if t == 4:
+            tracker.remove_queries([1])
+            assert np.isnan(tracker.stream_queries[1]).all()
+            with pytest.raises(ValueError, match="slot 1 holds no live query"):
+                tracker.remove_queries([1])
+    xy, vis, sc = tracker.result()
+    assert xy.shape == (7, len(video), 2)
+    np.testing.assert_array_equal(xy[[0, 2, 3]], batch_first[0][[0, 2, 3]])
+    np.testing.assert_array_equal(xy[1, :5], batch_first[0][1, :5])
+    assert np.isnan(xy[1, 5:]).all()
+    np.testing.assert_array_equal(xy[4:, 1:], batch_added[0][:, 1:])
+    np.testing.assert_array_equal(vis[4:, 1:], batch_added[1][:, 1:])
+    assert np.isnan(xy[4:, 0]).all() and not vis[4:, 0].any()
+    # The freed slot is reused; bad points and a stream without a lookback are refused.
+    assert tracker.add_queries([[10.0, 10.0]]) == [1]
+    with pytest.raises(ValueError, match="not finite"):
+        tracker.add_queries([[np.nan, 10.0]])
+    with pytest.raises(ValueError, match=r"\[M, 2\]"):
+        tracker.add_queries([[1.0, 2.0, 3.0]])
+    tracker.start(first)
+    with pytest.raises(RuntimeError, match="frame pushed first"):
+        tracker.add_queries(added)
+    for frame in video[:2]:
+        tracker.push_frame(frame)
+    with pytest.raises(ValueError, match="lookback"):
+        tracker.add_queries(added)
+    # With a lookback a stream may start with no queries.
+    tracker.start(np.zeros((0, 3), np.float32), lookback=0)
+    tracker.push_frame(video[0])
+    assert tracker.add_queries(added[:1]) == [0]
+    xy, _, _ = tracker.push_frame(video[1])
+    ref = tracker.track(video[:2], np.array([[0.0, 100.0, 80.0]], np.float32))
+    np.testing.assert_array_equal(xy[0], ref[0][0, 1])
+
+
 def test_non_contiguous_and_integer_inputs(tracker, clip_frames, clip_queries):
     video, _ = clip_frames
     ref = tracker.track(video[:3], clip_queries)
