@@ -3,9 +3,11 @@
 //! streaming read of the same bytes as the machine's memory-bandwidth reference.
 //!
 //! Group `decode`: what `--decode viterbi` adds per target frame at 256x192 and 256 queries
-//! (a 16 x 16 grid), in its two parts, on real cosine maps (the committed model on two frames
-//! of the README clip): the whole maps (`Matcher::score_maps`, 32 blocks of 8 queries) and
-//! the non-maximum-suppressed peak search over them (`tracker::decode::peaks`, k = 24).
+//! (a 16 x 16 grid), on real cosine maps (the committed model on two frames of the README
+//! clip), as the tracker runs it: the argmax path's top-1 (`Matcher::top_k`), the whole maps
+//! alone (`Matcher::score_maps`, 32 blocks of 8 queries into one reused buffer), and the maps
+//! with the non-maximum-suppressed peak search of each (`tracker::decode::peaks`, the
+//! definition, and `PeakSearch::find`, the tracker's, which gives the same peaks; k = 24).
 //!
 //! `cargo bench --bench matcher`; the "GiB/s" criterion prints for a matcher run counts the
 //! map bytes it streams (once per block of 8 queries): compare with `stream/read`.
@@ -73,7 +75,7 @@ fn bench(cr: &mut Criterion) {
 }
 
 fn bench_decode(cr: &mut Criterion) {
-    use pointst3r::tracker::decode::peaks;
+    use pointst3r::tracker::decode::{peaks, PeakSearch};
     use pointst3r::{Bundle, Network};
     let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let dir = root.join("models/pointst3r-small");
@@ -117,31 +119,57 @@ fn bench_decode(cr: &mut Criterion) {
         map1.sample(x as f32, y as f32, m.query_mut(i)).unwrap();
     }
     m.normalise(n).unwrap();
-    // All 256 maps (50 MB) kept, for the peak bench to read (the tracker reuses one block's
-    // 8 maps instead, so this writes to more memory than it does).
-    let mut maps = vec![0f32; n * w * h];
+    let hw = w * h;
+    // As the tracker runs them: each block's 8 maps into one reused buffer (1.5 MB), then
+    // their peaks; beside the argmax path's top-1 on the same queries, so the difference is
+    // what the Viterbi decoder adds to a pair's matching.
+    let mut maps = vec![0f32; BLOCK * hw];
+    let mut out = Vec::with_capacity(k);
+    let mut search = PeakSearch::new(w, h);
+    let mut fast = Vec::with_capacity(k);
+    // The search gives the definition's peaks (checked on every map here).
+    for b0 in (0..n).step_by(BLOCK) {
+        m.score_maps(&map2, b0, BLOCK, &mut maps).unwrap();
+        for q in 0..BLOCK {
+            let s = &maps[q * hw..(q + 1) * hw];
+            peaks(s, w, h, k, &mut out);
+            search.find(s, w, h, k, &mut fast);
+            assert_eq!(out, fast, "query {}", b0 + q);
+        }
+    }
     let mut g = cr.benchmark_group("decode");
     g.sample_size(10);
+    g.bench_function("argmax_top1/256q", |b| {
+        b.iter(|| m.top_k(&map2, n).unwrap()[0].index)
+    });
     g.bench_function("score_maps/256q", |b| {
         b.iter(|| {
             for b0 in (0..n).step_by(BLOCK) {
-                let hw = w * h;
-                m.score_maps(&map2, b0, BLOCK, &mut maps[b0 * hw..(b0 + BLOCK) * hw])
-                    .unwrap();
+                m.score_maps(&map2, b0, BLOCK, &mut maps).unwrap();
             }
         })
     });
-    let mut out = Vec::with_capacity(k);
-    g.bench_function("peaks/256q", |b| {
-        b.iter(|| {
-            let mut total = 0;
-            for q in 0..n {
-                peaks(&maps[q * w * h..(q + 1) * w * h], w, h, k, &mut out);
-                total += out.len();
-            }
-            total
-        })
-    });
+    for (name, fast_search) in [("maps+peaks/256q", false), ("maps+peak_search/256q", true)] {
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let mut total = 0;
+                for b0 in (0..n).step_by(BLOCK) {
+                    m.score_maps(&map2, b0, BLOCK, &mut maps).unwrap();
+                    for q in 0..BLOCK {
+                        let s = &maps[q * hw..(q + 1) * hw];
+                        if fast_search {
+                            search.find(s, w, h, k, &mut fast);
+                            total += fast.len();
+                        } else {
+                            peaks(s, w, h, k, &mut out);
+                            total += out.len();
+                        }
+                    }
+                }
+                total
+            })
+        });
+    }
     g.finish();
 }
 

@@ -441,6 +441,179 @@ pub fn peaks(scores: &[f32], w: usize, h: usize, k: usize, out: &mut Vec<(u32, f
     }
 }
 
+/// [`peaks`], fast: the same output, bit for bit, from far fewer pixel visits. The map is
+/// cut into blocks of [`PeakSearch::BLOCK`] x [`PeakSearch::BLOCK`] pixels; a first pass takes
+/// each block's maximum (column maxima over each band of rows, element-wise, so it
+/// vectorises; then one 8-wide reduction per block) and a histogram of them. The blocks whose
+/// maxima are among the highest (about [`PeakSearch::FIRST`], by the histogram) are searched
+/// first, so the `k` best peaks are found early and the k-th's score becomes a threshold every
+/// other block's maximum is compared with: a block below it cannot hold a peak that ranks and
+/// is skipped whole. Which blocks go first changes only the speed, never the result
+/// (insertion orders by score, then index). Buffers are sized by [`PeakSearch::new`]; a search
+/// allocates nothing.
+#[derive(Debug, Default)]
+pub struct PeakSearch {
+    /// Per band of rows: each column's largest score (NaN ignored; -inf when none).
+    cols: Vec<f32>,
+    /// Per block: its largest score.
+    blocks: Vec<f32>,
+    /// Histogram of the finite block maxima.
+    bins: Vec<u32>,
+}
+
+impl PeakSearch {
+    /// Block side, pixels.
+    pub const BLOCK: usize = 8;
+    /// Blocks to search first (at least; by the histogram).
+    pub const FIRST: usize = 16;
+    const BINS: usize = 256;
+
+    /// Buffers for `w x h` maps.
+    pub fn new(w: usize, h: usize) -> Self {
+        let bands = h.div_ceil(Self::BLOCK);
+        PeakSearch {
+            cols: vec![f32::NEG_INFINITY; bands * w],
+            blocks: vec![f32::NEG_INFINITY; bands * w.div_ceil(Self::BLOCK)],
+            bins: vec![0; Self::BINS],
+        }
+    }
+
+    /// [`peaks`] of `scores` (`w x h`) into `out`.
+    pub fn find(
+        &mut self,
+        scores: &[f32],
+        w: usize,
+        h: usize,
+        k: usize,
+        out: &mut Vec<(u32, f32)>,
+    ) {
+        debug_assert_eq!(scores.len(), w * h);
+        out.clear();
+        if k == 0 || w == 0 || h == 0 {
+            return;
+        }
+        const B: usize = PeakSearch::BLOCK;
+        let (bands, gx) = (h.div_ceil(B), w.div_ceil(B));
+        if self.cols.len() < bands * w
+            || self.blocks.len() < bands * gx
+            || self.bins.len() != Self::BINS
+        {
+            // A map larger than the buffers were made for (not the tracker's case).
+            *self = Self::new(w, h);
+        }
+        // Pass 1: block maxima (NaN ignored: `v > m` is false for it) and their range.
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for band in 0..bands {
+            let cols = &mut self.cols[band * w..(band + 1) * w];
+            cols.fill(f32::NEG_INFINITY);
+            for y in band * B..((band + 1) * B).min(h) {
+                for (c, &v) in cols.iter_mut().zip(&scores[y * w..(y + 1) * w]) {
+                    *c = if v > *c { v } else { *c };
+                }
+            }
+            for (g, block) in cols.chunks(B).enumerate() {
+                let m = block
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
+                self.blocks[band * gx + g] = m;
+                if m.is_finite() {
+                    lo = lo.min(m);
+                    hi = hi.max(m);
+                }
+            }
+        }
+        let blocks = &self.blocks[..bands * gx];
+        // The histogram's cut: blocks with maxima in the bins from `cut` up go first.
+        let cut = if hi > lo {
+            let scale = (Self::BINS - 1) as f32 / (hi - lo);
+            self.bins.fill(0);
+            for &m in blocks.iter().filter(|m| m.is_finite()) {
+                self.bins[(((m - lo) * scale) as usize).min(Self::BINS - 1)] += 1;
+            }
+            let (mut count, mut b) = (0, Self::BINS);
+            while b > 0 && count < Self::FIRST as u32 {
+                b -= 1;
+                count += self.bins[b];
+            }
+            lo + b as f32 / scale
+        } else {
+            f32::NEG_INFINITY
+        };
+        let visit = |r: usize, out: &mut Vec<(u32, f32)>| {
+            let (band, g) = (r / gx, r % gx);
+            for y in band * B..((band + 1) * B).min(h) {
+                for x in g * B..((g + 1) * B).min(w) {
+                    peak_insert(scores, w, h, k, (x, y), out);
+                }
+            }
+        };
+        // Pass 2: the best blocks first, then every other block that may still hold a ranking
+        // peak.
+        for (r, &m) in blocks.iter().enumerate() {
+            if m >= cut {
+                visit(r, out);
+            }
+        }
+        for (r, &m) in blocks.iter().enumerate() {
+            if m >= cut || (out.len() == k && m < out[k - 1].1) {
+                continue;
+            }
+            visit(r, out);
+        }
+    }
+}
+
+/// Whether (x, y) of `scores` is a peak: no 3x3 neighbour above it, and no equal one at a
+/// lower index. NaN is never a peak.
+#[inline(always)]
+fn is_peak(scores: &[f32], w: usize, h: usize, (x, y): (usize, usize)) -> bool {
+    let p = y * w + x;
+    let s = scores[p];
+    if s.is_nan() {
+        return false;
+    }
+    for yy in y.saturating_sub(1)..(y + 2).min(h) {
+        for xx in x.saturating_sub(1)..(x + 2).min(w) {
+            let q = yy * w + xx;
+            if q == p {
+                continue;
+            }
+            let t = scores[q];
+            if t > s || (t == s && q < p) {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+/// [`PeakSearch::find`]'s step at (x, y): inserts it into `out` (at most `k`, ordered by score
+/// descending then index ascending) if it is a peak that ranks, in whatever order pixels come.
+#[inline(always)]
+fn peak_insert(
+    scores: &[f32],
+    w: usize,
+    h: usize,
+    k: usize,
+    (x, y): (usize, usize),
+    out: &mut Vec<(u32, f32)>,
+) {
+    let p = (y * w + x) as u32;
+    let s = scores[p as usize];
+    let before = |&(i, v): &(u32, f32)| v > s || (v == s && i < p);
+    if out.len() == k && before(&out[k - 1]) {
+        return;
+    }
+    if !is_peak(scores, w, h, (x, y)) {
+        return;
+    }
+    let at = out.partition_point(before);
+    if out.len() == k {
+        out.pop();
+    }
+    out.insert(at, (p, s));
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -633,6 +806,8 @@ mod tests {
     #[test]
     fn peaks_match_the_definition() {
         let mut seed = 11u64;
+        // One search reused across sizes (it grows when a map is larger than its buffers).
+        let mut search = PeakSearch::new(4, 4);
         for &(w, h) in &[
             (1usize, 1usize),
             (5, 4),
@@ -640,13 +815,25 @@ mod tests {
             (37, 23),
             (64, 9),
             (3, 40),
+            (256, 40),
+            (100, 70),
         ] {
             for levels in [0u32, 4, 50] {
                 for k in [1usize, 3, 24] {
+                    // Noise (many peaks), or a smooth field (few, as cosine maps have).
+                    let smooth = k == 3;
                     let v: Vec<f32> = (0..w * h)
-                        .map(|_| {
-                            let x = lcg(&mut seed);
-                            if x < 0.02 {
+                        .map(|p| {
+                            let x = if smooth {
+                                let (px, py) = ((p % w) as f32, (p / w) as f32);
+                                0.5 + 0.25 * (px * 0.21).sin() * (py * 0.17).cos()
+                                    + 0.2 * (px * 0.05 + py * 0.09).sin()
+                            } else {
+                                lcg(&mut seed)
+                            };
+                            if smooth && p % 97 == 5 {
+                                f32::NEG_INFINITY
+                            } else if x < 0.02 {
                                 f32::NAN
                             } else if levels > 0 {
                                 (x * levels as f32).floor() / levels as f32
@@ -685,6 +872,9 @@ mod tests {
                     let mut got = Vec::new();
                     peaks(&v, w, h, k, &mut got);
                     assert_eq!(got, want, "{w}x{h} levels {levels} k {k}");
+                    let mut fast = Vec::new();
+                    search.find(&v, w, h, k, &mut fast);
+                    assert_eq!(fast, want, "PeakSearch {w}x{h} levels {levels} k {k}");
                 }
             }
         }

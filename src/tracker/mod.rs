@@ -55,7 +55,9 @@ use std::ops::Deref;
 use std::sync::Arc;
 
 pub use self::batch::ModelTracker;
-use self::decode::{viterbi_chain, Candidate, ChainScratch, LagChains, REFERENCE_WIDTH};
+use self::decode::{
+    viterbi_chain, Candidate, ChainScratch, LagChains, PeakSearch, REFERENCE_WIDTH,
+};
 pub use self::decode::{Decode, ViterbiParams};
 pub use self::options::{PixelConvention, TrackerOptions};
 use self::pair::{Group, PairMatcher, Rows};
@@ -225,6 +227,11 @@ impl PointTracker {
                 Vec::new()
             },
             peaks: Vec::with_capacity(kk),
+            search: if viterbi {
+                PeakSearch::new(wi, hi)
+            } else {
+                PeakSearch::default()
+            },
         };
         let sessions = (0..opts.threads.max(1))
             .map(|_| net.session())

@@ -1,7 +1,7 @@
 //! The per-pair hot path of the tracker: query groups, descriptor sampling, matching and the
 //! rows of the track buffer one pair writes.
 
-use super::decode::{peaks, Candidate};
+use super::decode::{Candidate, PeakSearch};
 use crate::error::{Error, Result};
 use crate::io::tracks::TrackPoint;
 use crate::matcher::{DescMap, Matcher, BLOCK};
@@ -39,6 +39,8 @@ pub(super) struct PairMatcher {
     pub(super) maps: Vec<f32>,
     /// One map's peaks (capacity `k`).
     pub(super) peaks: Vec<(u32, f32)>,
+    /// The peak search's buffers (sized for the maps when `viterbi`).
+    pub(super) search: PeakSearch,
     /// Whether candidates are kept for the Viterbi decoder.
     pub(super) viterbi: bool,
 }
@@ -167,7 +169,7 @@ impl PairMatcher {
                 self.matcher.score_maps(&map2, b0, nb, maps)?;
                 for kq in 0..nb {
                     let s = &maps[kq * hw..(kq + 1) * hw];
-                    peaks(s, w, h, kk, &mut self.peaks);
+                    self.search.find(s, w, h, kk, &mut self.peaks);
                     let k = b0 + kq;
                     let i = group.rows[k];
                     let cs = &mut cands[i * kk..(i + 1) * kk];
