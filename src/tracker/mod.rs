@@ -763,7 +763,7 @@ impl PointTracker {
         let lo = self.since[i].max(self.base);
         for forward in [true, false] {
             let ts: Vec<usize> = if forward {
-                (q + 1..end).collect()
+                ((q + 1).max(self.base)..end).collect()
             } else {
                 (lo..q).rev().collect()
             };
@@ -919,7 +919,10 @@ fn lag_tail_query(
     lag.backtrack(i, count, &mut picks);
     for (m, &j) in picks[..count].iter().enumerate() {
         let t = q + 1 + len - count + m;
-        set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
+        // (A history shortened below the lag by set_history may have dropped it.)
+        if t >= at.base {
+            set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
+        }
     }
 }
 
