@@ -3,25 +3,14 @@
 //! the argmax; with its defaults it jumps less; with 3D on, each picked candidate carries the
 //! pointmap's position at it; and what it cannot do yet is refused.
 
-use std::path::{Path, PathBuf};
+mod common;
+
 use std::sync::Arc;
 
+use common::{clip, net, root};
 use pointst3r::{
     Bundle, Decode, Network, PointTracker, Query, TrackerOptions, Tracks, ViterbiParams,
 };
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
-}
-
-fn clip(n: usize) -> Vec<image::RgbImage> {
-    (0..n)
-        .map(|i| {
-            pointst3r::io::imageio::read_rgb(&root().join(format!("assets/clip/{i:05}.jpg")))
-                .unwrap()
-        })
-        .collect()
-}
 
 fn queries((w, h): (u32, u32)) -> Vec<Query> {
     let mut q = Vec::new();
@@ -47,11 +36,6 @@ fn track(net: &Arc<Network>, frames: &[image::RgbImage], decode: Decode) -> Trac
     let mut t = PointTracker::new(net.clone(), size, &queries(size), opts).unwrap();
     t.push_frames(frames).unwrap();
     t.tracks().unwrap()
-}
-
-fn net() -> Arc<Network> {
-    let bundle = Bundle::open(root().join("models/pointst3r-small")).unwrap();
-    Arc::new(Network::load(&bundle).unwrap())
 }
 
 /// Frame-to-frame steps longer than `px` over all queries (frames where the point is visible

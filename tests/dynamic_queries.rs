@@ -6,30 +6,14 @@
 //! the Viterbi decoder: the batch path over the frames seen); freed slots are reused, so churn
 //! does not grow the buffers; bad calls are refused by name and change nothing.
 
-use std::path::{Path, PathBuf};
+mod common;
+
 use std::sync::Arc;
 
+use common::{clip, net};
 use pointst3r::{
-    Bundle, Decode, Network, PointTracker, Query, TrackPoint, TrackerOptions, Tracks, ViterbiParams,
+    Decode, Network, PointTracker, Query, TrackPoint, TrackerOptions, Tracks, ViterbiParams,
 };
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
-}
-
-fn clip(n: usize) -> Vec<image::RgbImage> {
-    (0..n)
-        .map(|i| {
-            pointst3r::io::imageio::read_rgb(&root().join(format!("assets/clip/{i:05}.jpg")))
-                .unwrap()
-        })
-        .collect()
-}
-
-fn net() -> Arc<Network> {
-    let bundle = Bundle::open(root().join("models/pointst3r-small")).unwrap();
-    Arc::new(Network::load(&bundle).unwrap())
-}
 
 /// `count` points spread over the frame, row `row` of a grid.
 fn points((w, h): (u32, u32), row: usize, count: usize) -> Vec<(f32, f32)> {
@@ -128,42 +112,47 @@ fn scenario(decode: Decode, lag: Option<usize>) {
     let want_a = batch(&net, &frames, &at(0, &a), opts(decode, lag, None));
     same(&got, 0, &want_a, 0, 0..n);
     same(&got, 3, &want_a, 3, 0..n);
-    // B: as batch tracking of B from frame 5, over frames 2.. (the lookback).
-    let want_b = batch(&net, &frames, &at(5, &b), opts(decode, lag, None));
-    let want_b_back = batch(&net, &frames[2..], &at(3, &b), opts(decode, lag, None));
-    for (k, &slot) in slots_b.iter().enumerate() {
-        for t in 0..n {
-            let g = got.get(slot, t);
-            if t < 2 {
-                assert!(g.is_pending(), "B {k} frame {t}");
-            } else if t >= 5 || matches!(decode, Decode::Argmax) {
-                assert_eq!(bits(&g), bits(&want_b.get(k, t)), "B {k} frame {t}");
-            } else {
-                // Backward Viterbi chains end where the lookback does: as a video starting there.
-                assert_eq!(
-                    bits(&g),
-                    bits(&want_b_back.get(k, t - 2)),
-                    "B {k} frame {t}"
-                );
-            }
-        }
-    }
-    // C: added at frame 7 into A[1]'s and A[2]'s slots, back to frame 4; A's old points gone.
-    let want_c = batch(&net, &frames, &at(7, &c), opts(decode, lag, None));
-    let want_c_back = batch(&net, &frames[4..], &at(3, &c), opts(decode, lag, None));
-    for (k, &slot) in slots_c.iter().enumerate() {
-        for t in 0..n {
-            let g = got.get(slot, t);
-            if t < 4 {
-                assert!(g.is_pending(), "C {k} frame {t}");
-            } else if t >= 7 || matches!(decode, Decode::Argmax) {
-                assert_eq!(bits(&g), bits(&want_c.get(k, t)), "C {k} frame {t}");
-            } else {
-                assert_eq!(
-                    bits(&g),
-                    bits(&want_c_back.get(k, t - 4)),
-                    "C {k} frame {t}"
-                );
+    // B: added at frame 5, back to frame 2 (the lookback); C: added at frame 7 into A[1]'s and
+    // A[2]'s slots, back to frame 4 (A's old points there gone).
+    let check = Added {
+        got: &got,
+        net: &net,
+        frames: &frames,
+        opts: opts(decode, lag, None),
+    };
+    check.added(&slots_b, &b, 5, 2);
+    check.added(&slots_c, &c, 7, 4);
+}
+
+/// What a stream's tracks are checked against.
+struct Added<'a> {
+    got: &'a Tracks,
+    net: &'a Arc<Network>,
+    frames: &'a [image::RgbImage],
+    opts: TrackerOptions,
+}
+
+impl Added<'_> {
+    /// The queries at `pts` added in `slots` at frame `q`, tracked back to frame `since`:
+    /// pending before `since`, and from there as batch tracking of the video that starts at
+    /// `since` (for the argmax that is the whole video's; for the Viterbi decoder the backward
+    /// chains end where the lookback does).
+    fn added(&self, slots: &[usize], pts: &[(f32, f32)], q: usize, since: usize) {
+        let want = batch(
+            self.net,
+            &self.frames[since..],
+            &at(q - since, pts),
+            self.opts,
+        );
+        for (k, &slot) in slots.iter().enumerate() {
+            for t in 0..self.frames.len() {
+                let g = self.got.get(slot, t);
+                if t < since {
+                    assert!(g.is_pending(), "slot {slot} frame {t}");
+                } else {
+                    let w = want.get(k, t - since);
+                    assert_eq!(bits(&g), bits(&w), "slot {slot} frame {t}");
+                }
             }
         }
     }
