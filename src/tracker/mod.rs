@@ -760,24 +760,29 @@ impl PointTracker {
             base: self.base,
         };
         let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
+        let forward: Vec<usize> = ((q + 1).max(self.base)..end).collect();
+        chain_into(
+            &self.cands,
+            points,
+            at,
+            (i, start),
+            &forward,
+            p,
+            scale,
+            scratch,
+        );
         let lo = self.since[i].max(self.base);
-        for forward in [true, false] {
-            let ts: Vec<usize> = if forward {
-                ((q + 1).max(self.base)..end).collect()
-            } else {
-                (lo..q).rev().collect()
-            };
-            let chain: Vec<&[Candidate]> = ts
-                .iter()
-                .map(|&t| &self.cands[at.cands(t, i)..at.cands(t, i) + p.k])
-                .collect();
-            let visible: Vec<bool> = ts.iter().map(|&t| points[at.point(t, i)].visible).collect();
-            let mut pick = vec![0usize; ts.len()];
-            viterbi_chain(start, &chain, &visible, p, scale, scratch, &mut pick);
-            for (&t, &j) in ts.iter().zip(&pick) {
-                set_pick(&mut points[at.point(t, i)], &self.cands[at.cands(t, i) + j]);
-            }
-        }
+        let backward: Vec<usize> = (lo..q).rev().collect();
+        chain_into(
+            &self.cands,
+            points,
+            at,
+            (i, start),
+            &backward,
+            p,
+            scale,
+            scratch,
+        );
     }
 }
 
@@ -868,21 +873,30 @@ fn backward_chain(
     scale: f32,
 ) {
     let ts: Vec<usize> = (since.max(at.base)..q).rev().collect();
+    let mut scratch = ChainScratch::default();
+    chain_into(cands, points, at, (i, start), &ts, p, scale, &mut scratch);
+}
+
+/// The Viterbi path of the query in slot `i` (point `start`) along frames `ts` (outward from
+/// its query frame), written into `points`.
+#[allow(clippy::too_many_arguments)]
+fn chain_into(
+    cands: &[Candidate],
+    points: &mut [TrackPoint],
+    at: Layout,
+    (i, start): (usize, (f32, f32)),
+    ts: &[usize],
+    p: &ViterbiParams,
+    scale: f32,
+    scratch: &mut ChainScratch,
+) {
     let chain: Vec<&[Candidate]> = ts
         .iter()
         .map(|&t| &cands[at.cands(t, i)..at.cands(t, i) + p.k])
         .collect();
     let visible: Vec<bool> = ts.iter().map(|&t| points[at.point(t, i)].visible).collect();
     let mut pick = vec![0usize; ts.len()];
-    viterbi_chain(
-        start,
-        &chain,
-        &visible,
-        p,
-        scale,
-        &mut ChainScratch::default(),
-        &mut pick,
-    );
+    viterbi_chain(start, &chain, &visible, p, scale, scratch, &mut pick);
     for (&t, &j) in ts.iter().zip(&pick) {
         set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
     }
