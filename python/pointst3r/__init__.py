@@ -229,7 +229,9 @@ class Tracker:
         """Pushes the stream's next frame (uint8 [H, W, 3], all of one size). Returns its points:
         (xy float32 [N, 2], visible bool [N], scores float32 [N][, xyz [N, 3]]); a query whose
         frame has not arrived reads NaN. When the frame is some queries' query frame, those are
-        also tracked back through the earlier frames (see `result`)."""
+        also tracked back through the earlier frames (see `result`). Rows are slots: the
+        queries given to `start` in order, then those `add_queries` placed (a removed query's
+        row reads NaN until its slot is reused)."""
         return self._t.push_frame(_frame(frame))
 
     def result(self):
