@@ -79,6 +79,24 @@ class NetConfig:
             if kind == "sigmoid" and math.isinf(vmax):
                 raise ValueError(f"{what} {(kind, vmin, vmax)}: 'sigmoid' needs a finite vmax")
 
+    @staticmethod
+    def mode_from_json(value, field: str) -> tuple:
+        """A confidence mode as `to_dict` writes it ({kind, vmin, vmax}, null = unbounded) or as
+        a list/tuple (kind, vmin, vmax) -> (kind, vmin, vmax) with math.inf for an open side."""
+        if isinstance(value, dict):
+            if set(value) != {"kind", "vmin", "vmax"}:
+                raise ValueError(f"{field} {value!r}: expected the keys kind, vmin, vmax")
+            kind, vmin, vmax = value["kind"], value["vmin"], value["vmax"]
+        elif isinstance(value, (list, tuple)) and len(value) == 3:
+            kind, vmin, vmax = value
+        else:
+            raise ValueError(f"{field} {value!r}: expected {{kind, vmin, vmax}} or [kind, vmin, vmax]")
+        if not isinstance(kind, str) or not isinstance(vmin, (int, float)) or isinstance(vmin, bool):
+            raise ValueError(f"{field} {value!r}: kind must be a string and vmin a number")
+        if vmax is not None and (not isinstance(vmax, (int, float)) or isinstance(vmax, bool)):
+            raise ValueError(f"{field} {value!r}: vmax must be a number or null")
+        return (kind, float(vmin), INF if vmax is None else float(vmax))
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["dpt_layer_dims"] = list(self.dpt_layer_dims)

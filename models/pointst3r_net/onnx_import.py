@@ -67,6 +67,9 @@ def _config_from_meta(meta: dict, path: Path) -> NetConfig:
     fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in c.items()
               if k in base.__dataclass_fields__ and k != "name"}
     try:
+        for k in ("conf_mode", "desc_conf_mode"):
+            if k in c:
+                fields[k] = NetConfig.mode_from_json(c[k], f"config.{k}")
         return get_config(c["name"], **fields)
     except (TypeError, ValueError) as e:
         raise ImportError_(f"{path}: field 'config': {e}") from e

@@ -88,3 +88,22 @@ def test_refusals(tmp_path):
     (bad / "model.json").write_text(json.dumps(m))
     with pytest.raises(ImportError_, match="config.name"):
         import_bundle(bad)
+    m["config"]["name"] = "tiny"
+    m["config"]["conf_mode"] = {"kind": "exp", "vmin": 1.0}
+    (bad / "model.json").write_text(json.dumps(m))
+    with pytest.raises(ImportError_, match="config.conf_mode"):
+        import_bundle(bad)
+
+
+def test_confidence_modes_read_back(tmp_path):
+    """model.json writes a confidence mode as {kind, vmin, vmax} (null: unbounded); the import
+    gives back the exported config's tuples, bounded or not."""
+    torch.manual_seed(4)
+    cfg = get_config("tiny", conf_mode=("sigmoid", 0.5, 3.0))
+    export_bundle(build_model(cfg, init="random"), tmp_path / "b")
+    m = json.loads((tmp_path / "b" / "model.json").read_text())
+    assert m["config"]["conf_mode"] == {"kind": "sigmoid", "vmin": 0.5, "vmax": 3.0}
+    assert m["config"]["desc_conf_mode"]["vmax"] is None
+    got, _ = import_bundle(tmp_path / "b")
+    assert got.cfg.conf_mode == ("sigmoid", 0.5, 3.0)
+    assert got.cfg.desc_conf_mode == cfg.desc_conf_mode
