@@ -7,8 +7,10 @@ total = ConfLoss(Regr3D(L21, avg-distance normalisation), alpha=0.2)
 with w_static = w_dynamic = 0.075, w_vis = 1.0 (paper, Eq. final_loss).
 
 Beyond the paper, off by default: + w_dense * the dense sub-pixel localisation cross-entropy
-(softmax over every pixel of view 2) and + w_distill * the similarity distillation KL from a
-pretrained teacher's descriptors (issue 23; models/README.md, "Localisation and distillation").
+(softmax over every pixel of view 2), + w_distill * the similarity distillation KL from a
+pretrained teacher's descriptors (issue 23; models/README.md, "Localisation and distillation")
+and + w_regress * the per-pixel regression of the descriptors onto the teacher's
+(`regress_loss`: 1 - cos(P d, t), P a learned linear map; "Regression onto DISK").
 """
 from __future__ import annotations
 
@@ -44,6 +46,9 @@ class LossConfig:
     distill_temperature: float = 0.05
     distill_teacher_temperature: float = 0.05
     distill_queries: int = 256
+    # per-pixel regression onto the teacher (not in the paper): mean over both views' pixels of
+    # 1 - cos(P d, t) for pairs whose video has teacher maps
+    w_regress: float = 0.0
 
 
 def _avg_dist_norm(p1, p2, v1, v2):
@@ -117,6 +122,17 @@ def distill_loss(d1, d2, t1, t2, q, ts, tt):
     return (pt * (torch.log(pt.clamp(min=1e-12)) - logps)).sum(1)
 
 
+def regress_loss(d, t, proj=None):
+    """Per-pixel regression of student descriptors onto teacher descriptors: mean of
+    1 - cos(P d, t). d: [N, D] student descriptors, t: [N, C] teacher (unit length), proj: a
+    module D -> C (None: D must equal C, the descriptors are compared as they are). 0 when the
+    projected descriptor points where the teacher's does, 2 when opposite."""
+    x = proj(d) if proj is not None else d
+    if x.shape[-1] != t.shape[-1]:
+        raise ValueError(f"regress_loss: student gives {x.shape[-1]} channels, teacher {t.shape[-1]}")
+    return (1 - F.cosine_similarity(x, t, dim=-1, eps=1e-6)).mean()
+
+
 def infonce_pair(d1, d2, c1, c2, i1, i2, neg1, neg2, temperature, match_conf, conf_alpha):
     """One pair. d1, d2: [HW, D] unit descriptors; c1, c2: [HW] desc confidences;
     i1, i2: [P] matched flat indices; neg1, neg2: extra negative indices.
@@ -134,7 +150,7 @@ def infonce_pair(d1, d2, c1, c2, i1, i2, neg1, neg2, temperature, match_conf, co
     return loss
 
 
-def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
+def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator, proj=None):
     B = pred["desc1"].shape[0]
     D = pred["desc1"].shape[-1]
     d1 = pred["desc1"].reshape(B, -1, D)
@@ -143,8 +159,11 @@ def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
     c2 = pred["desc_conf2"].reshape(B, -1)
     HW = d1.shape[1]
     H, W = pred["desc1"].shape[1:3]
-    stat, dyn, dense_s, dense_d, dist = [], [], [], [], []
+    stat, dyn, dense_s, dense_d, dist, regr = [], [], [], [], [], []
     for b in range(B):
+        if cfg.w_regress > 0 and "teach1" in batch and batch["teach1"][b] is not None:
+            t12 = torch.cat([batch["teach1"][b].reshape(HW, -1), batch["teach2"][b].reshape(HW, -1)])
+            regr.append(regress_loss(torch.cat([d1[b], d2[b]]), t12, proj).reshape(1))
         if cfg.w_distill > 0 and "teach1" in batch and batch["teach1"][b] is not None:
             t1 = batch["teach1"][b].reshape(HW, -1)
             t2 = batch["teach2"][b].reshape(HW, -1)
@@ -180,7 +199,8 @@ def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
         x = torch.cat(parts) if parts else d1.new_zeros(0)
         return x.mean() if x.numel() else zero
 
-    extra = {"dense_static": mean(dense_s), "dense_dynamic": mean(dense_d), "distill": mean(dist)}
+    extra = {"dense_static": mean(dense_s), "dense_dynamic": mean(dense_d), "distill": mean(dist),
+             "regress": mean(regr), "n_regress": len(regr)}
     ls = torch.cat(stat) if stat else d1.new_zeros(0)
     ld = torch.cat(dyn) if dyn else d1.new_zeros(0)
     return (ls.mean() if ls.numel() else zero), (ld.mean() if ld.numel() else zero), int(ls.numel()), \
@@ -205,15 +225,16 @@ def balanced_bce(logits, target, valid):
     return loss
 
 
-def total_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
-    """Steps that skip the DPT heads (no `pts3d1` in pred: matching-only steps) have no
-    regression term; their log reports it as NaN so curves do not mix the two kinds of step."""
+def total_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator, proj=None):
+    """`proj`: the regression term's learned map (`regress_loss`). Steps that skip the DPT heads
+    (no `pts3d1` in pred: matching-only steps) have no pointmap regression term; their log
+    reports it as NaN so curves do not mix the two kinds of step."""
     if "pts3d1" in pred:
         regr, parts = conf_regression_loss(pred, batch, cfg.conf_alpha)
         regr_log = float(regr)
     else:
         regr, parts, regr_log = pred["desc1"].new_zeros(()), {}, float("nan")
-    ls, ld, ns, nd, extra = matching_loss(pred, batch, cfg, rng)
+    ls, ld, ns, nd, extra = matching_loss(pred, batch, cfg, rng, proj)
     vis = pred["desc1"].new_zeros(())
     if "vis1" in pred:
         vis = balanced_bce(pred["vis1"], batch["vis1"], batch["valid1"]) + balanced_bce(pred["vis2"], batch["vis2"], batch["valid2"])
@@ -224,10 +245,15 @@ def total_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator):
         total = total + cfg.w_dense * dense
     if cfg.w_distill > 0:
         total = total + cfg.w_distill * extra["distill"]
+    if cfg.w_regress > 0:
+        total = total + cfg.w_regress * extra["regress"]
     logs = {"total": float(total), "conf_regr": regr_log, "match_static": float(ls), "match_dynamic": float(ld),
             "vis": float(vis), "n_static": ns, "n_dynamic": nd, **parts}
     if cfg.w_dense > 0:
         logs.update(dense_static=float(extra["dense_static"]), dense_dynamic=float(extra["dense_dynamic"]))
     if cfg.w_distill > 0:
         logs["distill"] = float(extra["distill"])
+    if cfg.w_regress > 0:
+        # NaN on a step without teacher pairs (not a zero that would pull the curve down)
+        logs["regress"] = float(extra["regress"]) if extra["n_regress"] else float("nan")
     return total, logs

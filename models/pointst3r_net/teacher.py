@@ -184,6 +184,10 @@ class TeacherMaps:
     def has(self, vid: str) -> bool:
         return (self.root / vid / "teach.npy").is_file()
 
+    def videos_with_maps(self, videos) -> list:
+        """The videos of `videos` (in order) that have a teacher map here."""
+        return [v for v in videos if self.has(v)]
+
     def video(self, vid: str):
         if vid not in self._maps:
             p = self.root / vid / "teach.npy"

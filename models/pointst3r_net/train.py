@@ -32,10 +32,19 @@ DEFAULT_STRIDES = "10,30,50,70,90,110,130,150,170"
 
 
 def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop=None, stride_weights="linear",
-               teacher=None, shift=0.0, scale_jitter=1.0, same_frame=0.0):
+               teacher=None, shift=0.0, scale_jitter=1.0, same_frame=0.0, pools=None):
+    """`pools` = (share, videos with teacher maps, videos without): each pair's video is drawn
+    from the first list with probability `share`, else from the second (`train --teacher-share`)."""
     items = []
     for b in range(batch_size):
-        if fixed is not None:
+        if fixed is None and pools is not None:
+            share, with_maps, without = pools
+            pool = with_maps if (step_rng.random() < share or not without) else without
+            vid = pool[int(step_rng.integers(len(pool)))]
+            items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, vid=vid, crop=crop,
+                                   stride_weights=stride_weights, teacher=teacher, shift=shift,
+                                   scale_jitter=scale_jitter, same_frame=same_frame))
+        elif fixed is not None:
             vid, i, j = fixed[b % len(fixed)]
             items.append(load_pair(ds, step_rng, cfg.width, cfg.height, strides, augment=augment, vid=vid, ij=(i, j),
                                    crop=crop, stride_weights=stride_weights, teacher=teacher, shift=shift,
@@ -76,8 +85,10 @@ def parse_crop(text, cfg):
 
 
 def step_plan(step, args, crop):
-    """What step `step` trains on: (crop or None for full size, run the pointmap heads?)."""
-    c = crop if (crop is not None and step < args.crop_steps) else None
+    """What step `step` trains on: (crop or None for full size, run the pointmap heads?). With
+    --full-every N every N-th step of the crop phase is full size too."""
+    n = getattr(args, "full_every", 0)
+    c = crop if (crop is not None and step < args.crop_steps and not (n and step % n == n - 1)) else None
     pm = args.pointmap_every > 0 and step % args.pointmap_every == 0
     return c, pm
 
@@ -140,11 +151,16 @@ def plot_losses(history, path):
     plt.close(fig)
 
 
-def save_ckpt(path, net, opt, step, history, args_dict):
+def save_ckpt(path, net, opt, step, history, args_dict, proj=None):
+    """`proj`: the regression term's learned map, kept for --resume under "regress_proj" (a
+    training device only: never exported)."""
     tmp = Path(str(path) + ".tmp")
-    torch.save({"model": net.state_dict(), "args": {"model": model_args_string(net.cfg)},
-                "config": net.cfg.to_dict(), "optimizer": opt.state_dict(), "step": step,
-                "history": history, "train_args": args_dict}, tmp)
+    ck = {"model": net.state_dict(), "args": {"model": model_args_string(net.cfg)},
+          "config": net.cfg.to_dict(), "optimizer": opt.state_dict(), "step": step,
+          "history": history, "train_args": args_dict}
+    if proj is not None:
+        ck["regress_proj"] = proj.state_dict()
+    torch.save(ck, tmp)
     os.replace(tmp, path)
 
 
@@ -174,7 +190,40 @@ def train(args) -> dict:
         raise SystemExit(f"error: --train-only {args.train_only!r} matches no parameter")
     net.to(device)
     params = [p for p in net.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
+    teacher = None
+    if args.teacher:
+        from .teacher import TeacherMaps
+
+        teacher = TeacherMaps(args.teacher, ds)
+        if args.w_distill <= 0 and args.w_regress <= 0 and args.teacher_share is None:
+            raise SystemExit("error: --teacher given but --w-distill and --w-regress are 0 and no --teacher-share: "
+                             "nothing would use it")
+    elif args.w_distill > 0 or args.w_regress > 0 or args.teacher_share is not None:
+        raise SystemExit("error: --w-distill, --w-regress and --teacher-share need --teacher")
+    pools = None
+    if args.teacher_share is not None:
+        if not 0 <= args.teacher_share <= 1:
+            raise SystemExit(f"error: --teacher-share {args.teacher_share}: must be a share in [0, 1]")
+        with_maps = teacher.videos_with_maps(ds.videos)
+        if not with_maps:
+            raise SystemExit(f"error: --teacher-share: {args.teacher} has maps for none of the videos of {args.data}")
+        pools = (args.teacher_share, with_maps, [v for v in ds.videos if v not in set(with_maps)])
+    proj = None
+    if args.w_regress > 0 and args.regress_proj == "linear":
+        # a learned linear map from the student's descriptors to the teacher's channels, started
+        # orthonormal (a rotation when the sizes match), trained faster than the network
+        g = torch.Generator().manual_seed(args.seed)
+        proj = torch.nn.Linear(cfg.local_feat_dim, teacher.channels, bias=False)
+        with torch.no_grad():
+            proj.weight.copy_(torch.nn.init.orthogonal_(torch.empty_like(proj.weight), generator=g))
+        proj.to(device)
+    elif args.w_regress > 0 and teacher.channels != cfg.local_feat_dim:
+        raise SystemExit(f"error: --regress-proj none needs as many teacher channels ({teacher.channels}) as "
+                         f"descriptor channels ({cfg.local_feat_dim})")
+    groups = [{"params": params, "lr_scale": 1.0}]
+    if proj is not None:
+        groups.append({"params": list(proj.parameters()), "lr_scale": args.regress_proj_lr_scale, "weight_decay": 0.0})
+    opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
     lcfg = LossConfig(npos=args.npos, dyn_ratio=args.dyn_ratio, temperature=args.temperature,
                       w_static=args.w_static, w_dynamic=args.w_dynamic, w_vis=args.w_vis,
                       match_conf=not args.no_match_conf, match_conf_alpha=args.match_conf_alpha,
@@ -182,7 +231,7 @@ def train(args) -> dict:
                       dense_queries=args.dense_queries, w_distill=args.w_distill,
                       distill_temperature=args.distill_temperature,
                       distill_teacher_temperature=args.distill_teacher_temperature,
-                      distill_queries=args.distill_queries)
+                      distill_queries=args.distill_queries, w_regress=args.w_regress)
     strides = [int(s) for s in args.strides.split(",")]
     start, history = 0, []
     last = out / "last.pth"
@@ -191,6 +240,10 @@ def train(args) -> dict:
             raise SystemExit(f"error: --resume but {last} does not exist")
         ck = torch.load(last, map_location=device, weights_only=True)
         load_state_dict_into(net, ck["model"])
+        if proj is not None:
+            if "regress_proj" not in ck:
+                raise SystemExit(f"error: --resume: {last} has no 'regress_proj' (written without --w-regress)")
+            proj.load_state_dict(ck["regress_proj"])
         opt.load_state_dict(ck["optimizer"])
         start, history = int(ck["step"]), list(ck["history"])
         print(f"resumed from {last} at step {start}")
@@ -206,24 +259,20 @@ def train(args) -> dict:
         raise SystemExit(f"error: --shift {args.shift}: must be at least 0 (model pixels)")
     if not args.scale_jitter >= 1:
         raise SystemExit(f"error: --scale-jitter {args.scale_jitter}: must be at least 1")
+    if args.full_every < 0:
+        raise SystemExit(f"error: --full-every {args.full_every}: must be at least 0")
     if not 0 <= args.same_frame <= 1:
         raise SystemExit(f"error: --same-frame {args.same_frame}: must be a share in [0, 1]")
-    teacher = None
-    if args.teacher:
-        from .teacher import TeacherMaps
-
-        teacher = TeacherMaps(args.teacher, ds)
-        if args.w_distill <= 0:
-            raise SystemExit("error: --teacher given but --w-distill is 0: nothing would use it")
-    elif args.w_distill > 0:
-        raise SystemExit("error: --w-distill needs --teacher")
+    # the maps are resampled per pair only when a loss reads them (a control run with
+    # --teacher-share alone draws the same pairs without paying for them)
+    maps_teacher = teacher if (args.w_distill > 0 or args.w_regress > 0) else None
 
     def build(step):
         rng = np.random.default_rng([args.seed, step])
         c, _ = step_plan(step, args, crop)
         b = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed,
-                       crop=c, stride_weights=args.stride_weights, teacher=teacher, shift=args.shift,
-                       scale_jitter=args.scale_jitter, same_frame=args.same_frame)
+                       crop=c, stride_weights=args.stride_weights, teacher=maps_teacher, shift=args.shift,
+                       scale_jitter=args.scale_jitter, same_frame=args.same_frame, pools=pools)
         return rng, b
 
     net.train()
@@ -243,19 +292,19 @@ def train(args) -> dict:
             if k in batch:
                 batch[k] = [v.to(device) if v is not None else None for v in batch[k]]
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, args.steps, args.lr, args.lr_min, args.warmup)
+            g["lr"] = lr_at(step, args.steps, args.lr, args.lr_min, args.warmup) * g.get("lr_scale", 1.0)
         if autocast is not None:
             with autocast:
                 pred = net(batch["img1"], batch["img2"], pointmap=run_pm)
             pred = {k: v.float() for k, v in pred.items()}
         else:
             pred = net(batch["img1"], batch["img2"], pointmap=run_pm)
-        loss, logs = total_loss(pred, batch, lcfg, rng)
+        loss, logs = total_loss(pred, batch, lcfg, rng, proj)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite loss at step {step}: {logs}")
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, args.clip)
+        torch.nn.utils.clip_grad_norm_(params + (list(proj.parameters()) if proj is not None else []), args.clip)
         opt.step()
         logs.update(step=step, lr=opt.param_groups[0]["lr"], time=round(time.time() - t0, 2),
                     pairs=(step + 1) * args.batch, size=list(batch["img1"].shape[-2:][::-1]),
@@ -270,9 +319,10 @@ def train(args) -> dict:
             regr = "-" if regr != regr else f"{regr:.4f}"
             print(f"step {step} loss {logs['total']:.4f} regr {regr} "
                   f"mS {logs['match_static']:.3f} mD {logs['match_dynamic']:.3f} vis {logs['vis']:.3f} "
+                  + (f"rg {logs['regress']:.3f} " if "regress" in logs else "") +
                   f"t {logs['time']:.0f}s", flush=True)
         if (step + 1) % args.save_every == 0 or step == args.steps - 1:
-            save_ckpt(last, net, opt, step + 1, history, vars(args))
+            save_ckpt(last, net, opt, step + 1, history, vars(args), proj)
             plot_losses(history, out / "loss.png")
         if args.snapshot_every and (step + 1) % args.snapshot_every == 0:
             # weights only (no optimiser): the learning-curve points (models/tools/learning_curve.py)
@@ -332,12 +382,26 @@ def build_parser():
     ap.add_argument("--distill-temperature", type=float, default=0.05, help="student softmax temperature")
     ap.add_argument("--distill-teacher-temperature", type=float, default=0.05)
     ap.add_argument("--distill-queries", type=int, default=256, help="random view-1 pixels per pair")
+    ap.add_argument("--w-regress", type=float, default=0.0,
+                    help="with --teacher: weight of the per-pixel regression of both views' descriptors onto "
+                         "the teacher's, 1 - cos(P d, t) (losses.regress_loss)")
+    ap.add_argument("--regress-proj", default="linear", choices=["linear", "none"],
+                    help="P: a learned linear map descriptor -> teacher channels (kept in last.pth, never "
+                         "exported), or none (the channel counts must match)")
+    ap.add_argument("--regress-proj-lr-scale", type=float, default=20.0,
+                    help="P's learning rate as a multiple of --lr (no weight decay)")
+    ap.add_argument("--teacher-share", type=float, default=None,
+                    help="with --teacher: draw this share of the pairs from the videos that have teacher maps, "
+                         "the rest from the others (alone, without a teacher loss: the control run's pairs)")
     ap.add_argument("--strides", default=DEFAULT_STRIDES)
     ap.add_argument("--stride-weights", default="linear", choices=["linear", "uniform"],
                     help="stride probability: growing linearly with the stride (default) or uniform")
     ap.add_argument("--crop", default="", help="train the first --crop-steps steps on WxH windows at the model's "
                     "scale (e.g. 128x96), the same region of both frames; full-size views after")
     ap.add_argument("--crop-steps", type=int, default=0)
+    ap.add_argument("--full-every", type=int, default=0,
+                    help="every N-th step of the crop phase is full size (0: none), so the full-size-only "
+                         "parts (visibility over the whole frame) keep training")
     ap.add_argument("--shift", type=float, default=0.0,
                     help="crop steps: move view 2's window by up to this many model pixels against view 1's "
                          "(uniform in x and y; sub-patch shifts the network must be equivariant to)")

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from pointst3r_net.data import DataError, SynthDataset, load_pair
-from pointst3r_net.losses import bilinear_targets, dense_localisation_loss, distill_loss
+from pointst3r_net.losses import bilinear_targets, dense_localisation_loss, distill_loss, regress_loss
 from pointst3r_net.teacher import TEACHERS, TeacherMaps, fit_pca, sample_teacher, write_teacher
-from pointst3r_net.train import build_parser, train
+from pointst3r_net.train import build_parser, make_batch, train
 from synth_fixture import write_dataset
 
 
@@ -150,7 +150,7 @@ def test_teacher_folder_for_another_dataset_refused(data, tmp_path, conv_teacher
 
 def test_distill_flags_checked(data, tmp_path):
     base = ["--data", str(data), "--out", str(tmp_path / "r"), "--config", "tiny", "--steps", "1"]
-    with pytest.raises(SystemExit, match="needs --teacher"):
+    with pytest.raises(SystemExit, match="need --teacher"):
         train(build_parser().parse_args(base + ["--w-distill", "1"]))
 
 
@@ -178,3 +178,90 @@ def test_dense_overfit_localises(data, tmp_path):
     last = np.mean([x["dense_static"] + x["dense_dynamic"] for x in h[-5:]])
     assert last < 0.6 * first, (first, last)
     assert acc > 0.2, acc
+
+
+def test_regress_loss_hand_computed():
+    t = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
+    # same direction (any length): 0; opposite: 2; orthogonal: 1
+    assert float(regress_loss(3 * t, t)) == pytest.approx(0.0, abs=1e-6)
+    assert float(regress_loss(-t, t)) == pytest.approx(2.0, abs=1e-6)
+    d = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.8, -0.6]])
+    assert float(regress_loss(d, t)) == pytest.approx(1.0, abs=1e-6)
+    # the learned map is applied first: a swap of the two channels makes d match t exactly
+    swap = torch.nn.Linear(2, 2, bias=False)
+    with torch.no_grad():
+        swap.weight.copy_(torch.tensor([[0.0, 1.0], [1.0, 0.0]]))
+    assert float(regress_loss(d[:2], t[:2], swap)) == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError, match="3 channels"):
+        regress_loss(torch.ones(4, 3), torch.ones(4, 2))
+
+
+def test_teacher_share_draws_from_the_right_videos(data, tmp_path, conv_teacher):
+    out = tmp_path / "teach"
+    write_teacher(data, None, tmp_path, "conv", 1.0, 4, out, batch=4, pca_frames=4, max_videos=1, progress=False)
+    ds = SynthDataset(data)
+    tm = TeacherMaps(out, ds)
+    with_maps = tm.videos_with_maps(ds.videos)
+    assert with_maps == ds.videos[:1]
+    without = ds.videos[1:]
+    cfg = __import__("pointst3r_net.config", fromlist=["get_config"]).get_config("tiny")
+    for share, want in ((1.0, set(with_maps)), (0.0, set(without))):
+        got = set()
+        for k in range(6):
+            b = make_batch(ds, np.random.default_rng(k), cfg, 2, [2, 4], augment=False, teacher=tm,
+                           pools=(share, with_maps, without))
+            got |= {m[0] for m in b["meta"]}
+            assert all((x is not None) == (m[0] in with_maps) for x, m in zip(b["teach1"], b["meta"]))
+        assert got == want
+
+
+def test_regression_trains_resumes_and_is_not_exported(data, tmp_path, conv_teacher):
+    """--w-regress with the learned map: the term is logged (NaN on steps without teacher pairs
+    is allowed, here every pair has maps), the map is saved in last.pth and restored by
+    --resume exactly; a control run with --teacher-share alone draws the same pairs."""
+    from pointst3r_net.export import export_bundle
+    from pointst3r_net.checkpoint import load_checkpoint
+    from pointst3r_net.model import build_model
+    from pointst3r_net.config import get_config
+
+    teach = tmp_path / "teach"
+    write_teacher(data, None, tmp_path, "conv", 1.0, 6, teach, batch=4, pca_frames=8, progress=False)
+
+    def args(out, *extra):
+        return build_parser().parse_args(["--data", str(data), "--out", str(out), "--config", "tiny",
+                                          "--batch", "2", "--npos", "128", "--threads", "1", "--warmup", "1",
+                                          "--log-every", "1000", "--save-every", "2", "--teacher", str(teach),
+                                          "--teacher-share", "1", *extra])
+
+    full = train(args(tmp_path / "a", "--steps", "4", "--w-regress", "2"))["history"]
+    assert all(0 < x["regress"] < 2 for x in full)
+    ck = torch.load(tmp_path / "a" / "last.pth", weights_only=True)
+    assert ck["regress_proj"]["weight"].shape == (6, get_config("tiny").local_feat_dim)
+    train(args(tmp_path / "b", "--steps", "2", "--w-regress", "2"))
+    part = train(args(tmp_path / "b", "--steps", "4", "--w-regress", "2", "--resume"))["history"]
+    np.testing.assert_allclose([x["total"] for x in full], [x["total"] for x in part], rtol=1e-5)
+    # the control run: same pairs, no regression term
+    ctrl = train(args(tmp_path / "c", "--steps", "2"))["history"]
+    assert "regress" not in ctrl[0]
+    # the exported bundle is the network alone
+    net = build_model(get_config("tiny"))
+    load_checkpoint(net, tmp_path / "a" / "last.pth")
+    export_bundle(net, tmp_path / "bundle")
+    assert not any("regress" in p.name for p in (tmp_path / "bundle").iterdir())
+
+
+def test_regress_flags_checked(data, tmp_path, conv_teacher):
+    base = ["--data", str(data), "--out", str(tmp_path / "r"), "--config", "tiny", "--steps", "1"]
+    with pytest.raises(SystemExit, match="need --teacher"):
+        train(build_parser().parse_args(base + ["--w-regress", "1"]))
+    with pytest.raises(SystemExit, match="need --teacher"):
+        train(build_parser().parse_args(base + ["--teacher-share", "0.5"]))
+    teach = tmp_path / "teach"
+    write_teacher(data, None, tmp_path, "conv", 1.0, 6, teach, batch=4, pca_frames=8, progress=False)
+    t = ["--teacher", str(teach)]
+    with pytest.raises(SystemExit, match="nothing would use it"):
+        train(build_parser().parse_args(base + t))
+    with pytest.raises(SystemExit, match="--teacher-share 1.5"):
+        train(build_parser().parse_args(base + t + ["--teacher-share", "1.5"]))
+    with pytest.raises(SystemExit, match="regress-proj none needs"):
+        train(build_parser().parse_args(base + t + ["--w-regress", "1", "--regress-proj", "none"]))

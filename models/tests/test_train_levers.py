@@ -134,6 +134,8 @@ def test_step_plan_and_curriculum(data):
     assert [p[0] for p in plans] == [(32, 32)] * 5 + [None] * 2
     assert [p[1] for p in plans] == [True, False, False, True, False, False, True]
     assert [dyn_ratio_at(s, a) for s in range(6)] == [0.5] * 4 + [0.95] * 2
+    b = _args(data, "/nonexistent", "--crop", "32x32", "--crop-steps", "7", "--full-every", "3")
+    assert [step_plan(s, b, crop)[0] for s in range(9)] == [(32, 32), (32, 32), None] * 2 + [(32, 32), None, None]
     for bad in ("40x32", "32", "128x96", "0x16"):
         with pytest.raises(SystemExit, match="--crop"):
             parse_crop(bad, get_config("tiny"))
