@@ -173,7 +173,12 @@ fn bench_int8(cr: &mut Criterion) {
         }
         let q: Vec<i8> = x.iter().map(|v| (v * 254.0) as i8).collect();
         let scales = vec![0.004; m];
-        for isa in [I8Isa::Avx512bw, I8Isa::Avx2] {
+        for isa in [
+            I8Isa::Avx512Vnni,
+            I8Isa::Avx512bw,
+            I8Isa::AvxVnni,
+            I8Isa::Avx2,
+        ] {
             if !isa.available() {
                 continue;
             }

@@ -113,10 +113,15 @@ fn int8_paths_stay_close(b: &Bundle, base: &PairOutputs, c: usize, min_mean: f64
     use pointst3r::runtime::LoadOptions;
     let mut kernels = vec![Int8Kernel::Tract, Int8Kernel::F32];
     kernels.extend(
-        [I8Isa::Avx2, I8Isa::Avx512bw]
-            .into_iter()
-            .filter(|i| i.available())
-            .map(Int8Kernel::Ours),
+        [
+            I8Isa::Avx2,
+            I8Isa::Avx512bw,
+            I8Isa::AvxVnni,
+            I8Isa::Avx512Vnni,
+        ]
+        .into_iter()
+        .filter(|i| i.available())
+        .map(Int8Kernel::Ours),
     );
     for kernel in kernels {
         let opts = LoadOptions {
@@ -161,7 +166,13 @@ fn every_int8_kernel_path_matches_the_standard_graph() {
     let p = plain.run(tvec!(Tensor::from(x.clone()).into())).unwrap();
     let p = p[0].to_plain_array_view::<f32>().unwrap();
     let mut kernels = vec![Int8Kernel::Tract, Int8Kernel::F32];
-    for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
+    for isa in [
+        I8Isa::Scalar,
+        I8Isa::Avx2,
+        I8Isa::Avx512bw,
+        I8Isa::AvxVnni,
+        I8Isa::Avx512Vnni,
+    ] {
         if isa.available() {
             kernels.push(Int8Kernel::Ours(isa));
         } else {

@@ -1,4 +1,4 @@
-//! int8 matrix products of our own, for x86 CPUs without VNNI or AMX.
+//! int8 matrix products of our own, for x86 CPUs with and without VNNI.
 //!
 //! On such CPUs tract 0.23 runs `MatMulInteger` through `avx2_mmm_i32_8x8` (i8 widened to
 //! i32): the int8 bundle tracked 2.5-3x slower than fp32. AVX2 and AVX-512BW have
@@ -18,8 +18,13 @@
 //!
 //! The 7-bit weights are the accuracy cost of this path (onnxruntime's `reduce_range` makes
 //! the same trade on these CPUs); `tests/quantized.rs` holds it to the same fidelity bounds as
-//! every other int8 path. Whether this kernel, tract's int8 or f32 on dequantised weights
-//! runs a layer is measured at load (`qops::choose_int8_kernels`).
+//! every other int8 path.
+//!
+//! With VNNI (AVX-512 VNNI, or AVX-VNNI on 256-bit vectors) one `vpdpbusd` sums four u8 x s8
+//! products straight into an i32 lane: no s16 intermediate to saturate, so those packings keep
+//! the bundle's full 8-bit weights (`w = w8`, scale as stored, `corr = 128 sum_k w8`) and one
+//! instruction replaces three. Whether one of our kernels, tract's int8 or f32 on dequantised
+//! weights runs a layer is measured at load (`qops::choose_int8_kernels`).
 
 /// Which micro-kernel runs: the packing (NR columns per panel) follows it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -30,6 +35,10 @@ pub enum I8Isa {
     Avx2,
     /// 512-bit `vpmaddubsw`: 12 x 32 tiles.
     Avx512bw,
+    /// 256-bit `vpdpbusd` (AVX-VNNI), full 8-bit weights: 4 x 16 tiles.
+    AvxVnni,
+    /// 512-bit `vpdpbusd` (AVX-512 VNNI), full 8-bit weights: 12 x 32 tiles.
+    Avx512Vnni,
 }
 
 impl I8Isa {
@@ -37,6 +46,11 @@ impl I8Isa {
     pub fn detect() -> I8Isa {
         #[cfg(target_arch = "x86_64")]
         {
+            for isa in [I8Isa::Avx512Vnni, I8Isa::AvxVnni] {
+                if isa.available() {
+                    return isa;
+                }
+            }
             if std::arch::is_x86_feature_detected!("avx512bw") {
                 return I8Isa::Avx512bw;
             }
@@ -55,6 +69,16 @@ impl I8Isa {
             I8Isa::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
             #[cfg(target_arch = "x86_64")]
             I8Isa::Avx512bw => std::arch::is_x86_feature_detected!("avx512bw"),
+            #[cfg(target_arch = "x86_64")]
+            I8Isa::AvxVnni => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("avxvnni")
+            }
+            #[cfg(target_arch = "x86_64")]
+            I8Isa::Avx512Vnni => {
+                std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vnni")
+            }
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -63,17 +87,23 @@ impl I8Isa {
     /// Rows of a micro-tile.
     pub fn mr(self) -> usize {
         match self {
-            I8Isa::Avx2 => 4,
-            I8Isa::Scalar | I8Isa::Avx512bw => 12,
+            I8Isa::Avx2 | I8Isa::AvxVnni => 4,
+            I8Isa::Scalar | I8Isa::Avx512bw | I8Isa::Avx512Vnni => 12,
         }
     }
 
     /// Columns of a weight panel.
     pub fn nr(self) -> usize {
         match self {
-            I8Isa::Avx2 => 16,
-            I8Isa::Scalar | I8Isa::Avx512bw => 32,
+            I8Isa::Avx2 | I8Isa::AvxVnni => 16,
+            I8Isa::Scalar | I8Isa::Avx512bw | I8Isa::Avx512Vnni => 32,
         }
+    }
+
+    /// Whether the packing keeps the full 8-bit weights (the VNNI kernels, which cannot
+    /// saturate) rather than the 7-bit halves `vpmaddubsw` needs.
+    pub fn full_weights(self) -> bool {
+        matches!(self, I8Isa::AvxVnni | I8Isa::Avx512Vnni)
     }
 
     pub fn name(self) -> &'static str {
@@ -81,6 +111,8 @@ impl I8Isa {
             I8Isa::Scalar => "scalar",
             I8Isa::Avx2 => "avx2",
             I8Isa::Avx512bw => "avx512bw",
+            I8Isa::AvxVnni => "avxvnni",
+            I8Isa::Avx512Vnni => "avx512vnni",
         }
     }
 }
@@ -106,9 +138,10 @@ pub struct PackedI8 {
     pub kq: usize,
     /// Per NR-column panel, per k-quad, NR columns x 4 bytes (k, k+1, k+2, k+3), zero padded.
     data: Vec<i8>,
-    /// `128 * sum_k w7[k, j]`, padded to whole panels.
+    /// `128 * sum_k w[k, j]` (`w` = w7, or w8 for [`I8Isa::full_weights`]), padded to
+    /// whole panels.
     corr: Vec<i32>,
-    /// `2 * wscale[j]`, padded.
+    /// `2 * wscale[j]` (w7) or `wscale[j]` (w8), padded.
     scale: Vec<f32>,
     /// The bias, padded (zeros when there is none).
     bias: Option<Vec<f32>>,
@@ -131,6 +164,7 @@ impl PackedI8 {
             "PackedI8: bias shorter than n"
         );
         let nr = isa.nr();
+        let full = isa.full_weights();
         let kq = k.div_ceil(4);
         let panels = n.div_ceil(nr);
         let plen = kq * nr * 4;
@@ -149,7 +183,7 @@ impl PackedI8 {
                     for b in 0..4.min(k - q * 4) {
                         let at = (q * 4 + b) * ldw + p * nr;
                         for (c, &v) in w8[at..at + cols].iter().enumerate() {
-                            let w = halve(v);
+                            let w = if full { v } else { halve(v) };
                             quad[c * 4 + b] = w;
                             corr[c] += 128 * i32::from(w);
                         }
@@ -161,7 +195,8 @@ impl PackedI8 {
             p.resize(panels * nr, 0.0);
             p
         };
-        let scale: Vec<f32> = pad(ws).iter().map(|s| 2.0 * s).collect();
+        let f = if full { 1.0 } else { 2.0 };
+        let scale: Vec<f32> = pad(ws).iter().map(|s| f * s).collect();
         PackedI8 {
             k,
             n,
@@ -313,6 +348,12 @@ pub fn gemm_packed(ap: &[u8], m: usize, w: &PackedI8, scales: &[f32], y: &mut [f
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: as above, for AVX2.
                 I8Isa::Avx2 if run_simd => unsafe { x86::kernel_avx2(w, scales, y, t) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above, for AVX-512 VNNI.
+                I8Isa::Avx512Vnni if run_simd => unsafe { x86::kernel_avx512vnni(w, scales, y, t) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above, for AVX-VNNI.
+                I8Isa::AvxVnni if run_simd => unsafe { x86::kernel_avxvnni(w, scales, y, t) },
                 _ => kernel_scalar(w, scales, y, t),
             }
         }
@@ -498,10 +539,32 @@ mod x86 {
     /// AVX-512BW must be available; `w.isa` is `Avx512bw` (NR = 32, MR = 12).
     #[target_feature(enable = "avx512f,avx512bw")]
     pub unsafe fn kernel_avx512(w: &PackedI8, scales: &[f32], y: &mut [f32], t: Tile) {
+        // SAFETY: the features `tile512::<false>` uses are enabled here.
+        unsafe { tile512::<false>(w, scales, y, t) }
+    }
+
+    /// The same tile with one `vpdpbusd` per 16 columns and k-quad (full 8-bit weights).
+    ///
+    /// # Safety
+    /// AVX-512BW and AVX-512 VNNI must be available; `w.isa` is `Avx512Vnni`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub unsafe fn kernel_avx512vnni(w: &PackedI8, scales: &[f32], y: &mut [f32], t: Tile) {
+        // SAFETY: the features `tile512::<true>` uses are enabled here.
+        unsafe { tile512::<true>(w, scales, y, t) }
+    }
+
+    /// The 12 x 32 tile's body, inlined into a caller that enables its instructions.
+    ///
+    /// # Safety
+    /// AVX-512F/BW (and AVX-512 VNNI when `VNNI`) must be enabled in the caller; the packing
+    /// has NR = 32, MR = 12.
+    #[inline(always)]
+    unsafe fn tile512<const VNNI: bool>(w: &PackedI8, scales: &[f32], y: &mut [f32], t: Tile) {
         const MR: usize = 12;
         const NR: usize = 32;
         let (n, kq) = (w.n, w.kq);
         assert!(w.isa.nr() == NR && w.isa.mr() == MR && t.rows >= 1 && t.rows <= MR);
+        assert!(w.isa.full_weights() == VNNI);
         assert!(t.ap.len() >= kq * MR * 4);
         assert!((t.r0 + t.rows) * n <= y.len());
         assert!(scales.len() == 1 || scales.len() >= t.r0 + t.rows);
@@ -521,10 +584,15 @@ mod x86 {
             for (r, acc_r) in acc.iter_mut().enumerate() {
                 // SAFETY: q < kq, r < MR: within the block (asserted).
                 let a = _mm512_set1_epi32(unsafe { quad(t.ap, MR, q, r) });
-                let p0 = _mm512_madd_epi16(_mm512_maddubs_epi16(a, w0), ones);
-                let p1 = _mm512_madd_epi16(_mm512_maddubs_epi16(a, w1), ones);
-                acc_r[0] = _mm512_add_epi32(acc_r[0], p0);
-                acc_r[1] = _mm512_add_epi32(acc_r[1], p1);
+                if VNNI {
+                    acc_r[0] = _mm512_dpbusd_epi32(acc_r[0], a, w0);
+                    acc_r[1] = _mm512_dpbusd_epi32(acc_r[1], a, w1);
+                } else {
+                    let p0 = _mm512_madd_epi16(_mm512_maddubs_epi16(a, w0), ones);
+                    let p1 = _mm512_madd_epi16(_mm512_maddubs_epi16(a, w1), ones);
+                    acc_r[0] = _mm512_add_epi32(acc_r[0], p0);
+                    acc_r[1] = _mm512_add_epi32(acc_r[1], p1);
+                }
             }
         }
         let c0 = t.p * NR;
@@ -586,10 +654,33 @@ mod x86 {
     /// AVX2 must be available; `w.isa` is `Avx2` (NR = 16, MR = 4).
     #[target_feature(enable = "avx2")]
     pub unsafe fn kernel_avx2(w: &PackedI8, scales: &[f32], y: &mut [f32], t: Tile) {
+        // SAFETY: the features `tile256::<false>` uses are enabled here.
+        unsafe { tile256::<false>(w, scales, y, t) }
+    }
+
+    /// The same tile with one `vpdpbusd` (AVX-VNNI) per 8 columns and k-quad (full 8-bit
+    /// weights).
+    ///
+    /// # Safety
+    /// AVX2 and AVX-VNNI must be available; `w.isa` is `AvxVnni`.
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub unsafe fn kernel_avxvnni(w: &PackedI8, scales: &[f32], y: &mut [f32], t: Tile) {
+        // SAFETY: the features `tile256::<true>` uses are enabled here.
+        unsafe { tile256::<true>(w, scales, y, t) }
+    }
+
+    /// The 4 x 16 tile's body, inlined into a caller that enables its instructions.
+    ///
+    /// # Safety
+    /// AVX2 (and AVX-VNNI when `VNNI`) must be enabled in the caller; the packing has NR = 16,
+    /// MR = 4.
+    #[inline(always)]
+    unsafe fn tile256<const VNNI: bool>(w: &PackedI8, scales: &[f32], y: &mut [f32], t: Tile) {
         const MR: usize = 4;
         const NR: usize = 16;
         let (n, kq) = (w.n, w.kq);
         assert!(w.isa.nr() == NR && w.isa.mr() == MR && t.rows >= 1 && t.rows <= MR);
+        assert!(w.isa.full_weights() == VNNI);
         assert!(t.ap.len() >= kq * MR * 4);
         assert!((t.r0 + t.rows) * n <= y.len());
         assert!(scales.len() == 1 || scales.len() >= t.r0 + t.rows);
@@ -609,10 +700,15 @@ mod x86 {
             for (r, acc_r) in acc.iter_mut().enumerate() {
                 // SAFETY: q < kq, r < MR: within the block (asserted).
                 let a = _mm256_set1_epi32(unsafe { quad(t.ap, MR, q, r) });
-                let p0 = _mm256_madd_epi16(_mm256_maddubs_epi16(a, w0), ones);
-                let p1 = _mm256_madd_epi16(_mm256_maddubs_epi16(a, w1), ones);
-                acc_r[0] = _mm256_add_epi32(acc_r[0], p0);
-                acc_r[1] = _mm256_add_epi32(acc_r[1], p1);
+                if VNNI {
+                    acc_r[0] = _mm256_dpbusd_avx_epi32(acc_r[0], a, w0);
+                    acc_r[1] = _mm256_dpbusd_avx_epi32(acc_r[1], a, w1);
+                } else {
+                    let p0 = _mm256_madd_epi16(_mm256_maddubs_epi16(a, w0), ones);
+                    let p1 = _mm256_madd_epi16(_mm256_maddubs_epi16(a, w1), ones);
+                    acc_r[0] = _mm256_add_epi32(acc_r[0], p0);
+                    acc_r[1] = _mm256_add_epi32(acc_r[1], p1);
+                }
             }
         }
         let c0 = t.p * NR;
@@ -659,6 +755,23 @@ mod x86 {
 mod tests {
     use super::*;
 
+    const ALL: [I8Isa; 5] = [
+        I8Isa::Scalar,
+        I8Isa::Avx2,
+        I8Isa::Avx512bw,
+        I8Isa::AvxVnni,
+        I8Isa::Avx512Vnni,
+    ];
+
+    /// The weight a packing for `isa` multiplies by.
+    fn packed_weight(isa: I8Isa, w8: i8) -> i8 {
+        if isa.full_weights() {
+            w8
+        } else {
+            halve(w8)
+        }
+    }
+
     fn noise_i8(n: usize, seed: u32) -> Vec<i8> {
         let mut s = seed.wrapping_mul(747796405).wrapping_add(2891336453);
         (0..n)
@@ -676,9 +789,11 @@ mod tests {
             .collect()
     }
 
-    /// The definition, in i64: `sum_k q w7` then the rescale.
+    /// The definition, in i64: `sum_k q w` (w7 = w8 / 2 with the scale doubled, or w8 for the
+    /// full-weight packings) then the rescale.
     #[allow(clippy::too_many_arguments)]
     fn naive(
+        isa: I8Isa,
         q: &[i8],
         m: usize,
         k: usize,
@@ -693,10 +808,13 @@ mod tests {
         for i in 0..m {
             for j in 0..n {
                 let acc: i64 = (0..k)
-                    .map(|kk| i64::from(q[i * k + kk]) * i64::from(halve(w8[kk * ldw + j])))
+                    .map(|kk| {
+                        i64::from(q[i * k + kk]) * i64::from(packed_weight(isa, w8[kk * ldw + j]))
+                    })
                     .sum();
                 let si = if s.len() > 1 { s[i] } else { s[0] };
-                let v = ((acc as i32) as f32 * (2.0 * ws[j])) * si;
+                let f = if isa.full_weights() { 1.0 } else { 2.0 };
+                let v = ((acc as i32) as f32 * (f * ws[j])) * si;
                 y[i * n + j] = bias.map_or(v, |b| v + b[j]);
             }
         }
@@ -732,7 +850,7 @@ mod tests {
                 .map(|v| (v - 1.5) * 3.0)
                 .collect();
             for per_token in [true, false] {
-                for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
+                for isa in ALL {
                     let mut q = vec![0i8; m * k];
                     let mut s1 = vec![0f32; if per_token { m } else { 1 }];
                     crate::runtime::kernels::quant::quantize_rows(
@@ -765,14 +883,14 @@ mod tests {
                 .map(|i| ((i * 7919 + 13) % 256) as u8 as i8)
                 .collect();
             let ws = vec![0.5f32; n];
-            for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
+            for isa in ALL {
                 let p = PackedI8::new(isa, &w8, (k, ldw, n), &ws, None);
                 let (nr, kq) = (isa.nr(), k.div_ceil(4));
                 let mut data = vec![0i8; n.div_ceil(nr) * kq * nr * 4];
                 let mut corr = vec![0i32; n.div_ceil(nr) * nr];
                 for kk in 0..k {
                     for j in 0..n {
-                        let w = halve(w8[kk * ldw + j]);
+                        let w = packed_weight(isa, w8[kk * ldw + j]);
                         data[(((j / nr) * kq + kk / 4) * nr + j % nr) * 4 + kk % 4] = w;
                         corr[j] += 128 * i32::from(w);
                     }
@@ -800,10 +918,11 @@ mod tests {
     }
 
     /// Hand case: q = [[1, -2, 3]], w8 = [[2], [4], [-6]] (w7 = [1, 2, -3]), ws = 0.5 (doubled:
-    /// 1.0), scale 0.25, bias 1: sum = 1 - 4 - 9 = -12, y = -12 * 1.0 * 0.25 + 1 = -2.
+    /// 1.0), scale 0.25, bias 1: sum = 1 - 4 - 9 = -12, y = -12 * 1.0 * 0.25 + 1 = -2. With the
+    /// full weights: sum = 2 - 8 - 18 = -24, y = -24 * 0.5 * 0.25 + 1 = -2.
     #[test]
     fn hand_case() {
-        for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
+        for isa in ALL {
             let y = run(
                 isa,
                 &[1, -2, 3],
@@ -845,10 +964,30 @@ mod tests {
                 vec![0.03],
             ] {
                 for bias in [None, Some(&b[..])] {
-                    let want = naive(&q, m, k, &w8, ldw, n, &ws, &s, bias);
+                    let want = naive(I8Isa::Scalar, &q, m, k, &w8, ldw, n, &ws, &s, bias);
                     let reference = run(I8Isa::Scalar, &q, m, k, &w8, ldw, n, &ws, &s, bias);
                     assert_eq!(reference, want, "scalar {m}x{k}x{n}");
-                    for isa in [I8Isa::Avx2, I8Isa::Avx512bw] {
+                    for isa in &ALL[1..] {
+                        let isa = *isa;
+                        let want = naive(isa, &q, m, k, &w8, ldw, n, &ws, &s, bias);
+                        let p = PackedI8::new(isa, &w8, (k, ldw, n), &ws, bias);
+                        // the scalar kernel on this packing: the reference for its layout
+                        let mut reference = vec![0f32; m * n];
+                        let mut ap = Vec::new();
+                        pack_rows(isa, &q, m, k, &mut ap);
+                        for (b, blk) in ap.chunks_exact(p.kq * isa.mr() * 4).enumerate() {
+                            let r0 = b * isa.mr();
+                            for pi in 0..p.panels() {
+                                let t = Tile {
+                                    ap: blk,
+                                    r0,
+                                    rows: isa.mr().min(m - r0),
+                                    p: pi,
+                                };
+                                kernel_scalar(&p, &s, &mut reference, t);
+                            }
+                        }
+                        assert_eq!(reference, want, "scalar on the {isa:?} packing {m}x{k}x{n}");
                         if !isa.available() {
                             eprintln!("{isa:?} not available on this CPU: not tested here");
                             continue;
@@ -876,12 +1015,13 @@ mod tests {
             let q = vec![qa; m * k];
             let w8 = vec![wa; k * n];
             let ws = vec![1.0; n];
-            let want = naive(&q, m, k, &w8, n, n, &ws, &[1.0], None);
-            assert_eq!(
-                want[0],
-                f32::from(qa) * f32::from(halve(wa)) * 2.0 * k as f32
-            );
-            for isa in [I8Isa::Scalar, I8Isa::Avx2, I8Isa::Avx512bw] {
+            for isa in ALL {
+                let want = naive(isa, &q, m, k, &w8, n, n, &ws, &[1.0], None);
+                let f = if isa.full_weights() { 1.0 } else { 2.0 };
+                assert_eq!(
+                    want[0],
+                    f32::from(qa) * f32::from(packed_weight(isa, wa)) * f * k as f32
+                );
                 if isa.available() {
                     assert_eq!(
                         run(isa, &q, m, k, &w8, n, n, &ws, &[1.0], None),

@@ -54,6 +54,8 @@ impl Int8Kernel {
 
     fn parse(s: &str) -> Option<Int8Kernel> {
         Some(match s {
+            "ours-avx512vnni" => Int8Kernel::Ours(I8Isa::Avx512Vnni),
+            "ours-avxvnni" => Int8Kernel::Ours(I8Isa::AvxVnni),
             "ours-avx512bw" => Int8Kernel::Ours(I8Isa::Avx512bw),
             "ours-avx2" => Int8Kernel::Ours(I8Isa::Avx2),
             "ours-scalar" => Int8Kernel::Ours(I8Isa::Scalar),
@@ -82,6 +84,8 @@ impl Int8Policy {
         Ok(match s {
             "" | "measure" => Int8Policy::Measure,
             "ours" => Int8Policy::Force(Int8Kernel::Ours(I8Isa::detect())),
+            "avx512vnni" => Int8Policy::Force(Int8Kernel::Ours(I8Isa::Avx512Vnni)),
+            "avxvnni" => Int8Policy::Force(Int8Kernel::Ours(I8Isa::AvxVnni)),
             "avx512bw" => Int8Policy::Force(Int8Kernel::Ours(I8Isa::Avx512bw)),
             "avx2" => Int8Policy::Force(Int8Kernel::Ours(I8Isa::Avx2)),
             "scalar" => Int8Policy::Force(Int8Kernel::Ours(I8Isa::Scalar)),
@@ -89,8 +93,8 @@ impl Int8Policy {
             "f32" => Int8Policy::Force(Int8Kernel::F32),
             other => {
                 return Err(format!(
-                    "POINTST3R_INT8_KERNEL={other:?}: expected measure, ours, avx512bw, avx2, \
-                     scalar, tract or f32"
+                    "POINTST3R_INT8_KERNEL={other:?}: expected measure, ours, avx512vnni, avxvnni, \
+                     avx512bw, avx2, scalar, tract or f32"
                 ))
             }
         })
@@ -533,7 +537,7 @@ fn cache_path() -> Option<PathBuf> {
 }
 
 /// Bumped whenever a kernel of ours changes speed: older measurements are then ignored.
-const KERNELS_VERSION: u32 = 1;
+const KERNELS_VERSION: u32 = 2;
 
 /// What the cache is keyed by: a measurement holds for this CPU model and features, this
 /// tract and this crate's kernels (whose speed it timed).
@@ -746,7 +750,9 @@ mod tests {
         );
         let e = Int8Policy::parse("fast").unwrap_err();
         assert!(
-            e.contains("POINTST3R_INT8_KERNEL") && e.contains("avx512bw"),
+            e.contains("POINTST3R_INT8_KERNEL")
+                && e.contains("avx512bw")
+                && e.contains("avx512vnni"),
             "{e}"
         );
         // Every kernel's cache name reads back as itself.
@@ -756,11 +762,18 @@ mod tests {
             Int8Kernel::Ours(I8Isa::Scalar),
             Int8Kernel::Ours(I8Isa::Avx2),
             Int8Kernel::Ours(I8Isa::Avx512bw),
+            Int8Kernel::Ours(I8Isa::AvxVnni),
+            Int8Kernel::Ours(I8Isa::Avx512Vnni),
         ] {
             assert_eq!(Int8Kernel::parse(&k.name()), Some(k));
         }
         // A kernel this CPU lacks cannot be forced.
-        for isa in [I8Isa::Avx2, I8Isa::Avx512bw] {
+        for isa in [
+            I8Isa::Avx2,
+            I8Isa::Avx512bw,
+            I8Isa::AvxVnni,
+            I8Isa::Avx512Vnni,
+        ] {
             let r = Int8Policy::Force(Int8Kernel::Ours(isa)).resolve();
             assert_eq!(r.is_ok(), isa.available());
         }
