@@ -19,10 +19,18 @@ cargo build --quiet --features embed-model --bin pointst3r
 mkdir -p target/embedded && cp target/debug/pointst3r target/embedded/pointst3r
 export POINTST3R_EMBEDDED_EXE="$PWD/target/embedded/pointst3r"
 cargo test --workspace --all-targets "$@"
+cli="$PWD/target/debug/pointst3r"
+if [ "${POINTST3R_FREE_DISK:-0}" = 1 ]; then
+  # Low-disk machines (CI sets this): keep the CLI the Python tests drive, drop the rest of
+  # the debug build (its ~30 test binaries) before the wheel's release build.
+  mkdir -p target/ci && cp "$cli" target/ci/pointst3r && cli="$PWD/target/ci/pointst3r"
+  rm -rf target/debug
+  df -h . | tail -1
+fi
 # The Python package as a user gets it: the distributable wheel (scripts/wheel.sh: a release
 # build carrying the bundles and the executable), installed here and, by
 # python/tests/test_wheel.py, into a fresh environment outside the clone.
 wheel="$(PYTHON="$PWD/$venv/bin/python" ./scripts/wheel.sh target/wheels | tail -1)"
 "$venv/bin/pip" install --quiet --disable-pip-version-check --force-reinstall --no-deps "$wheel"
-POINTST3R_WHEEL="$PWD/$wheel" POINTST3R_CLI="$PWD/target/debug/pointst3r" \
+POINTST3R_WHEEL="$PWD/$wheel" POINTST3R_CLI="$cli" \
   "$venv/bin/python" -m pytest -q python/tests
