@@ -207,7 +207,8 @@ def train(args) -> dict:
         with_maps = teacher.videos_with_maps(ds.videos)
         if not with_maps:
             raise SystemExit(f"error: --teacher-share: {args.teacher} has maps for none of the videos of {args.data}")
-        pools = (args.teacher_share, with_maps, [v for v in ds.videos if v not in set(with_maps)])
+        mapped = set(with_maps)
+        pools = (args.teacher_share, with_maps, [v for v in ds.videos if v not in mapped])
     proj = None
     if args.w_regress > 0 and args.regress_proj == "linear":
         # a learned linear map from the student's descriptors to the teacher's channels, started
