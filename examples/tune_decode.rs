@@ -5,10 +5,10 @@
 //! and for measuring the chosen ones on val at the price of one tracking run.
 //!
 //! ```text
-//! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG] ...]
+//! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG][,occ=O] ...]
 //! ```
 //!
-//! A fifth value scores the streaming decoder with that fixed lag (`track --lag`), simulated
+//! `TUNE_REFINE=1` tracks with sub-pixel refinement (`track --refine`). A fifth value scores the streaming decoder with that fixed lag (`track --lag`), simulated
 //! over the same candidates frame by frame (`PointTracker::tracks_decoded_lag`).
 //!
 //! Writes `OUT_DIR/decode_<i>.npz` (the predictions, `pointst3r eval --predictions` layout)
@@ -28,6 +28,7 @@ struct Multi {
     decodes: Vec<(Decode, Option<usize>)>,
     writers: Vec<PredictionWriter>,
     kmax: usize,
+    refine: bool,
 }
 
 impl Tracker for Multi {
@@ -55,6 +56,7 @@ impl Tracker for Multi {
                 ..Default::default()
             }),
             frames_hint: frames.len(),
+            refine: self.refine,
             ..TrackerOptions::default()
         };
         let size = frames[0].dimensions();
@@ -92,7 +94,9 @@ fn row(name: &str, m: &Metrics, dynamic: Option<&Metrics>, stat: Option<&Metrics
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 3 {
-        anyhow::bail!("usage: tune_decode DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG] ...]");
+        anyhow::bail!(
+            "usage: tune_decode DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG][,occ=O] ...]"
+        );
     }
     let (dataset, model, out) = (
         PathBuf::from(&args[0]),
@@ -103,26 +107,38 @@ fn main() -> anyhow::Result<()> {
     let sets: Vec<&str> = if args.len() > 3 {
         args[3..].iter().map(|s| s.as_str()).collect()
     } else {
-        vec!["24,2,40,0.05"]
+        vec!["48,3,40,0.03,occ=1"]
     };
     for s in sets {
-        let v: Vec<f32> = s
-            .split(',')
-            .map(|x| x.trim().parse::<f32>())
-            .collect::<Result<_, _>>()
-            .map_err(|e| anyhow::anyhow!("{s}: {e}"))?;
-        anyhow::ensure!(
-            v.len() == 4 || v.len() == 5,
-            "{s}: expected K,SIGMA,CAP,TEMP or K,SIGMA,CAP,TEMP,LAG"
-        );
-        let p = ViterbiParams {
-            k: v[0] as usize,
-            sigma: v[1],
-            cap: v[2],
-            temperature: v[3],
+        // K,SIGMA,CAP,TEMP then, optionally, LAG and/or occ=O (the occluded steps' share of
+        // the motion cost).
+        let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+        let num = |x: &str| {
+            x.parse::<f32>()
+                .map_err(|e| anyhow::anyhow!("{s}: {x}: {e}"))
         };
+        anyhow::ensure!(
+            parts.len() >= 4,
+            "{s}: expected K,SIGMA,CAP,TEMP[,LAG][,occ=O]"
+        );
+        let mut p = ViterbiParams {
+            k: num(parts[0])? as usize,
+            sigma: num(parts[1])?,
+            cap: num(parts[2])?,
+            temperature: num(parts[3])?,
+            occluded_motion: 0.0,
+        };
+        let mut lag = None;
+        for x in &parts[4..] {
+            match x.split_once('=') {
+                None => lag = Some(num(x)? as usize),
+                Some(("lag", v)) => lag = Some(num(v)? as usize),
+                Some(("occ", v)) => p.occluded_motion = num(v)?,
+                Some((key, _)) => anyhow::bail!("{s}: unknown value {key}"),
+            }
+        }
         p.validate().map_err(anyhow::Error::msg)?;
-        decodes.push((Decode::Viterbi(p), v.get(4).map(|&l| l as usize)));
+        decodes.push((Decode::Viterbi(p), lag));
     }
     let kmax = decodes.iter().map(|d| d.0.candidates()).max().unwrap_or(1);
     std::fs::create_dir_all(&out)?;
@@ -141,6 +157,8 @@ fn main() -> anyhow::Result<()> {
         decodes: decodes.clone(),
         writers,
         kmax,
+        // TUNE_REFINE=1: candidates refined to sub-pixel positions (`track --refine`).
+        refine: std::env::var("TUNE_REFINE").is_ok_and(|v| v == "1"),
     };
     eval::evaluate(&*ds, &mut multi, QueryMode::First, None, &mut |name| {
         eprintln!("{name} done at {:.0} s", start.elapsed().as_secs_f64())
@@ -162,11 +180,16 @@ fn main() -> anyhow::Result<()> {
         let name = match d {
             (Decode::Argmax, _) => "argmax".to_string(),
             (Decode::Viterbi(p), lag) => format!(
-                "viterbi k {} sigma {} cap {} temp {}{}",
+                "viterbi k {} sigma {} cap {} temp {}{}{}",
                 p.k,
                 p.sigma,
                 p.cap,
                 p.temperature,
+                if p.occluded_motion > 0.0 {
+                    format!(", occluded motion {}", p.occluded_motion)
+                } else {
+                    String::new()
+                },
                 lag.map_or(String::new(), |l| format!(", lag {l}"))
             ),
         };

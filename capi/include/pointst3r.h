@@ -55,6 +55,11 @@ typedef struct Pt3Viterbi {
    * offline path, decoded by [`pt3_tracker_decode`] over the whole video.
    */
   int32_t lag;
+  /**
+   * Share of the motion cost a step into or out of a frame the visibility head calls
+   * occluded pays, 0 to 1 (0: free; 1: the head's call plays no part in the path).
+   */
+  float occluded_motion;
 } Pt3Viterbi;
 
 /**

@@ -78,6 +78,9 @@ pub struct Pt3Viterbi {
     /// pushed, memory bounded by the lag (a history longer than it may be set); negative: the
     /// offline path, decoded by [`pt3_tracker_decode`] over the whole video.
     pub lag: i32,
+    /// Share of the motion cost a step into or out of a frame the visibility head calls
+    /// occluded pays, 0 to 1 (0: free; 1: the head's call plays no part in the path).
+    pub occluded_motion: f32,
 }
 
 /// One query in one frame.
@@ -367,6 +370,7 @@ pub unsafe extern "C" fn pt3_viterbi_defaults(out: *mut Pt3Viterbi) -> Pt3Status
                 cap: d.cap,
                 temperature: d.temperature,
                 lag: -1,
+                occluded_motion: d.occluded_motion,
             }
         };
         Ok(())
@@ -399,6 +403,7 @@ pub unsafe extern "C" fn pt3_tracker_new_viterbi(
         sigma: v.sigma,
         cap: v.cap,
         temperature: v.temperature,
+        occluded_motion: v.occluded_motion,
     };
     if let Err(e) = p.validate() {
         return guard(|| Err(invalid(e)));

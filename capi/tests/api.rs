@@ -277,9 +277,11 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
             cap: 0.0,
             temperature: 0.0,
             lag: 7,
+            occluded_motion: -1.0,
         };
         assert_eq!(pt3_viterbi_defaults(&mut v), PT3_OK);
         assert_eq!(v.k as usize, ViterbiParams::default().k);
+        assert_eq!(v.occluded_motion, ViterbiParams::default().occluded_motion);
         assert_eq!(v.lag, -1, "offline by default");
         let mut t = null_mut();
         assert_eq!(
@@ -331,6 +333,16 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
             PT3_ERR_INVALID
         );
         assert!(last().contains("viterbi k 0"), "{}", last());
+        assert!(none.is_null());
+        let bad = Pt3Viterbi {
+            occluded_motion: 2.0,
+            ..v
+        };
+        assert_eq!(
+            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &bad, &mut none),
+            PT3_ERR_INVALID
+        );
+        assert!(last().contains("occluded motion 2"), "{}", last());
         assert!(none.is_null());
         assert_eq!(
             pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, null(), &mut none),

@@ -111,8 +111,9 @@ class Tracker:
     decode: "argmax" (the paper's: each frame's best match on its own) or "viterbi" (a path
     through each query's best local maxima along the video; README "Decoding"), with its
     parameters viterbi_k (candidates per frame), viterbi_sigma (motion scale, px at 256 wide),
-    viterbi_cap (largest step, px at 256 wide) and viterbi_temperature (None: the defaults of
-    `pointst3r track --decode viterbi`). With "viterbi", `push_frame` returns each frame's
+    viterbi_cap (largest step, px at 256 wide), viterbi_temperature and viterbi_occluded_motion
+    (the share of the motion cost a step into or out of a frame called occluded pays, 0 to 1)
+    (None: the defaults of `pointst3r track --decode viterbi`). With "viterbi", `push_frame` returns each frame's
     provisional (argmax) points and `track` / `result` the path; viterbi_lag=L streams instead
     (fixed-lag smoothing, `track --lag L`): frame t's points are final once frame t + L has
     been pushed (`frame`), memory bounded by L (a `history` longer than L may be given).
@@ -131,6 +132,7 @@ class Tracker:
         viterbi_cap: Optional[float] = None,
         viterbi_temperature: Optional[float] = None,
         viterbi_lag: Optional[int] = None,
+        viterbi_occluded_motion: Optional[float] = None,
     ):
         if precision not in _PRECISIONS:
             raise ValueError(f"precision {precision!r}: give one of {', '.join(_PRECISIONS)}")
@@ -151,6 +153,7 @@ class Tracker:
             viterbi_sigma,
             viterbi_cap,
             viterbi_temperature,
+            viterbi_occluded_motion,
             viterbi_lag,
         )
 

@@ -168,7 +168,7 @@ impl Tracker {
     #[new]
     #[pyo3(signature = (model=None, precision=None, threads=None, three_d=false, refine=false,
         decode="argmax", viterbi_k=None, viterbi_sigma=None, viterbi_cap=None,
-        viterbi_temperature=None, viterbi_lag=None))]
+        viterbi_temperature=None, viterbi_occluded_motion=None, viterbi_lag=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -182,6 +182,7 @@ impl Tracker {
         viterbi_sigma: Option<f32>,
         viterbi_cap: Option<f32>,
         viterbi_temperature: Option<f32>,
+        viterbi_occluded_motion: Option<f32>,
         viterbi_lag: Option<usize>,
     ) -> PyResult<Self> {
         let decode = match decode {
@@ -190,6 +191,7 @@ impl Tracker {
                     || viterbi_sigma.is_some()
                     || viterbi_cap.is_some()
                     || viterbi_temperature.is_some()
+                    || viterbi_occluded_motion.is_some()
                     || viterbi_lag.is_some()
                 {
                     return Err(PyValueError::new_err(
@@ -205,6 +207,7 @@ impl Tracker {
                     sigma: viterbi_sigma.unwrap_or(d.sigma),
                     cap: viterbi_cap.unwrap_or(d.cap),
                     temperature: viterbi_temperature.unwrap_or(d.temperature),
+                    occluded_motion: viterbi_occluded_motion.unwrap_or(d.occluded_motion),
                 };
                 p.validate().map_err(PyValueError::new_err)?;
                 Decode::Viterbi(p)

@@ -284,3 +284,14 @@ def test_viterbi_decode_equals_the_cli(tmp_path, clip_frames, clip_queries):
         pointst3r.Tracker(decode="beam")
     with pytest.raises(ValueError, match="viterbi"):
         pointst3r.Tracker(viterbi_sigma=3.0)
+    with pytest.raises(ValueError, match="occluded motion 1.5"):
+        pointst3r.Tracker(decode="viterbi", viterbi_occluded_motion=1.5)
+    with pytest.raises(ValueError, match="viterbi"):
+        pointst3r.Tracker(viterbi_occluded_motion=0.0)
+    # The occluded steps free again (the previous default): still a valid decoding, and the
+    # CLI's with the same flag.
+    out3 = tmp_path / "cli_free.npz"
+    run_cli("track", "--threads", "2", "--frames", frames, "--queries", CLIP / "queries.csv",
+            "--decode", "viterbi", "--viterbi-occluded-motion", "0", "--out", out3)
+    free = pointst3r.Tracker(threads=2, decode="viterbi", viterbi_occluded_motion=0.0)
+    np.testing.assert_array_equal(free.track(video, clip_queries)[0], np.load(out3)["tracks"])

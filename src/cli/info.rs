@@ -69,9 +69,10 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
     println!(
         "decoders: argmax (default: each frame's cosine argmax on its own, the paper's); viterbi \
          (--decode viterbi: a path through each query's {} best local maxima per frame, motion \
-         sigma {} px / cap {} px at 256 wide, temperature {}; offline, or streaming with --lag L: \
-         each frame final L frames after it arrives)",
-        v.k, v.sigma, v.cap, v.temperature
+         sigma {} px / cap {} px at 256 wide, temperature {}, steps across frames called \
+         occluded charged {} of the motion cost; offline, or streaming with --lag L: each frame \
+         final L frames after it arrives)",
+        v.k, v.sigma, v.cap, v.temperature, v.occluded_motion
     );
     let bundle = open_model(a.model.as_deref(), a.precision.as_deref())?;
     let dir = bundle.dir().to_path_buf();

@@ -23,8 +23,7 @@ pub mod track;
 pub struct DecodeArgs {
     /// `argmax`: each target frame's cosine argmax on its own (the paper's tracker).
     /// `viterbi`: a path through each query's best local maxima along the video, outward from
-    /// its query frame, with a motion cost and the visibility head as the occluded state
-    /// (offline unless --lag; README "Decoding").
+    /// its query frame, with a motion cost (offline unless --lag; README "Decoding").
     #[arg(long, value_enum, default_value = "argmax")]
     pub decode: DecodeKind,
     /// Viterbi: candidates (local maxima of the cosine map) per query and frame.
@@ -39,6 +38,11 @@ pub struct DecodeArgs {
     /// Viterbi: cosine units per unit of motion cost.
     #[arg(long, default_value_t = ViterbiParams::default().temperature)]
     pub viterbi_temperature: f32,
+    /// Viterbi: share of the motion cost a step into or out of a frame the visibility head
+    /// calls occluded pays, 0 to 1 (0: free, the point can be re-found anywhere after an
+    /// occlusion; 1: the head's call plays no part in the path).
+    #[arg(long, default_value_t = ViterbiParams::default().occluded_motion)]
+    pub viterbi_occluded_motion: f32,
     /// Viterbi, streaming: fixed-lag smoothing, each frame's points final L frames after it
     /// arrives (0: at once), as a live stream would get them; without it, the offline path
     /// over the whole video.
@@ -70,6 +74,7 @@ impl DecodeArgs {
                     sigma: self.viterbi_sigma,
                     cap: self.viterbi_cap,
                     temperature: self.viterbi_temperature,
+                    occluded_motion: self.viterbi_occluded_motion,
                 };
                 if let Err(e) = p.validate() {
                     bail!("--viterbi-{}", e.trim_start_matches("viterbi "));

@@ -10,9 +10,11 @@
 //! - a step between consecutive frames where the point is visible costs
 //!   `min(d, cap)^2 / (2 sigma^2)`, `d` the distance between the two picks in pixels of the
 //!   frame scaled to [`REFERENCE_WIDTH`] (so the motion model follows the frame size);
-//! - the visibility head's call is the occluded state: a step into or out of a frame where the
-//!   point is predicted occluded costs nothing, so a point that disappears can be re-found
-//!   anywhere after the occlusion, and an occluded frame keeps its own best candidate.
+//! - a step into or out of a frame where the visibility head calls the point occluded costs
+//!   `occluded_motion` times that: 0 makes such steps free (the head's call as the occluded
+//!   state: a point that disappears can be re-found anywhere after the occlusion); the
+//!   default, 1, charges them like any other, since with today's visibility head (OA below
+//!   the all-visible floor) free steps let tracks jump more often than they re-find a point.
 //!
 //! The path minimises the summed cost exactly (Viterbi: `O(frames k^2)` per query). Offline
 //! ([`viterbi_chain`] over the whole video) or streaming ([`LagChains`]: fixed-lag smoothing,
@@ -51,17 +53,24 @@ pub struct ViterbiParams {
     pub cap: f32,
     /// Cosine units per unit of cost.
     pub temperature: f32,
+    /// Share of the motion cost a step into or out of a frame the visibility head calls
+    /// occluded pays (0: such steps are free, so the point can be re-found anywhere after an
+    /// occlusion; 1: the head's call plays no part in the path).
+    pub occluded_motion: f32,
 }
 
 impl Default for ViterbiParams {
     fn default() -> Self {
         // Chosen on four training videos (`examples/tune_decode.rs` on train videos
-        // 490-493 of the 256x192 training set; README "Decoding").
+        // 490-493 of the 256x192 training set; README "Decoding"). With the committed model's
+        // visibility head, paying the full motion cost across its occluded calls was better
+        // than free steps there (22.26 against 21.42 delta_avg at k 24, sigma 2).
         ViterbiParams {
-            k: 24,
-            sigma: 2.0,
+            k: 48,
+            sigma: 3.0,
             cap: 40.0,
-            temperature: 0.05,
+            temperature: 0.03,
+            occluded_motion: 1.0,
         }
     }
 }
@@ -80,6 +89,10 @@ impl ViterbiParams {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("viterbi {what} {v} is not a positive number"));
             }
+        }
+        let o = self.occluded_motion;
+        if !(o.is_finite() && (0.0..=1.0).contains(&o)) {
+            return Err(format!("viterbi occluded motion {o} is not in 0..=1"));
         }
         Ok(())
     }
@@ -211,6 +224,8 @@ fn chain_first(
     for (j, c) in cands[..p.k].iter().enumerate() {
         let m = if visible {
             motion(start, c, p, scale)
+        } else if p.occluded_motion > 0.0 {
+            p.occluded_motion * motion(start, c, p, scale)
         } else {
             0.0
         };
@@ -219,14 +234,14 @@ fn chain_first(
 }
 
 /// One step of the recurrence: frame f's costs `cur` and back-pointers `back` (`k` each) from
-/// frame f - 1's costs `prev`; `free`: the point is predicted occluded in one of the two
-/// frames (the step costs nothing).
+/// frame f - 1's costs `prev`; `occluded`: the point is predicted occluded in one of the two
+/// frames (the step costs `occluded_motion` times the motion cost).
 #[allow(clippy::too_many_arguments)]
 fn chain_step(
     prev: &[f32],
     prev_cands: &[Candidate],
     cands: &[Candidate],
-    free: bool,
+    occluded: bool,
     p: &ViterbiParams,
     scale: f32,
     cur: &mut [f32],
@@ -246,10 +261,12 @@ fn chain_step(
             if !pc.is_finite() {
                 continue;
             }
-            let t = if free {
-                pc
-            } else {
+            let t = if !occluded {
                 pc + motion((pcand.x, pcand.y), c, p, scale)
+            } else if p.occluded_motion > 0.0 {
+                pc + p.occluded_motion * motion((pcand.x, pcand.y), c, p, scale)
+            } else {
+                pc
             };
             // Ties go to the lower index (the better-scored candidate).
             if t < bc {
@@ -647,9 +664,12 @@ mod tests {
             }
             let best = cands[f].iter().map(|c| c.score).fold(f32::MIN, f32::max);
             total += (best - c.score) / p.temperature;
+            let d2 = ((prev.0 - c.x) * scale).powi(2) + ((prev.1 - c.y) * scale).powi(2);
+            let m = d2.min(p.cap * p.cap) / (2.0 * p.sigma * p.sigma);
             if visible[f] && prev_vis {
-                let d2 = ((prev.0 - c.x) * scale).powi(2) + ((prev.1 - c.y) * scale).powi(2);
-                total += d2.min(p.cap * p.cap) / (2.0 * p.sigma * p.sigma);
+                total += m;
+            } else {
+                total += p.occluded_motion * m;
             }
             prev = (c.x, c.y);
             prev_vis = visible[f];
@@ -675,6 +695,8 @@ mod tests {
                 sigma: 2.0 + 6.0 * lcg(&mut seed),
                 cap: 5.0 + 40.0 * lcg(&mut seed),
                 temperature: 0.01 + 0.1 * lcg(&mut seed),
+                // Free occluded steps, the full motion cost, or a share of it.
+                occluded_motion: [0.0, 1.0, lcg(&mut seed)][case % 3],
             };
             let scale = 0.5 + lcg(&mut seed);
             let cands: Vec<Vec<Candidate>> = (0..n)
@@ -737,6 +759,7 @@ mod tests {
             sigma: 3.0,
             cap: 40.0,
             temperature: 0.05,
+            occluded_motion: 0.0,
         };
         // Frame 0: a distractor 30 px away scores a little higher than the true point 1 px
         // away: the path takes the near one.
@@ -893,5 +916,12 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().is_err());
+        for o in [-0.1, 1.5, f32::NAN] {
+            let bad = ViterbiParams {
+                occluded_motion: o,
+                ..Default::default()
+            };
+            assert!(bad.validate().unwrap_err().contains("occluded motion"));
+        }
     }
 }
