@@ -133,10 +133,69 @@ unsafe fn blocked_avx2(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> 
     blocked_nb::<8>(map, q, nb, out)
 }
 
+/// AVX-512: [`blocked`]'s operations written out in intrinsics, 16 pixels per `zmm` by the
+/// block's queries. (The generic body at `V = 16` is not vectorised by LLVM under
+/// `avx512f`: it came out as scalar FMAs with lane inserts and stack spills, 140 ms a pair on
+/// a Sapphire Rapids core against 26 ms for the AVX2 body on Zen 2.) `vfmadd` is `mul_add`,
+/// `vsqrtps` and `vdivps` are correctly rounded like `sqrt` and `/`, so the bits are the
+/// reference's (tested).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn blocked_avx512(map: &DescMap, q: &[f32], nb: usize, out: &mut [f32]) -> bool {
-    blocked_nb::<16>(map, q, nb, out)
+    // SAFETY (each arm): this function's own contract (AVX-512F present).
+    unsafe {
+        match nb {
+            1 => blocked512::<1>(map, q, out),
+            2 => blocked512::<2>(map, q, out),
+            3 => blocked512::<3>(map, q, out),
+            4 => blocked512::<4>(map, q, out),
+            5 => blocked512::<5>(map, q, out),
+            6 => blocked512::<6>(map, q, out),
+            7 => blocked512::<7>(map, q, out),
+            _ => blocked512::<BLOCK>(map, q, out),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn blocked512<const NB: usize>(map: &DescMap, q: &[f32], out: &mut [f32]) -> bool {
+    use std::arch::x86_64::*;
+    const V: usize = 16;
+    let (c, hw, data) = (map.channels(), map.pixels(), map.data());
+    assert!(q.len() >= NB * c && out.len() >= NB * hw && data.len() >= c * hw);
+    let mut finite = true;
+    let full = hw / V * V;
+    let (zero, one, max) = (
+        _mm512_setzero_ps(),
+        _mm512_set1_ps(1.0),
+        _mm512_set1_ps(f32::MAX),
+    );
+    let mut p = 0;
+    while p < full {
+        let mut nrm = zero;
+        let mut acc = [zero; NB];
+        for ch in 0..c {
+            // SAFETY: ch * hw + p + V <= c * hw (p + V <= full <= hw), checked above.
+            let t = unsafe { _mm512_loadu_ps(data.as_ptr().add(ch * hw + p)) };
+            nrm = _mm512_fmadd_ps(t, t, nrm);
+            for (b, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_fmadd_ps(_mm512_set1_ps(q[b * c + ch]), t, *a);
+            }
+        }
+        finite &= _mm512_cmp_ps_mask::<_CMP_LE_OQ>(nrm, max) == 0xffff;
+        let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(nrm, zero);
+        let inv = _mm512_maskz_div_ps(pos, one, _mm512_sqrt_ps(nrm));
+        for (b, &a) in acc.iter().enumerate() {
+            // SAFETY: b * hw + p + V <= NB * hw, checked above.
+            unsafe { _mm512_storeu_ps(out.as_mut_ptr().add(b * hw + p), _mm512_mul_ps(a, inv)) };
+        }
+        p += V;
+    }
+    for p in full..hw {
+        finite &= pixel(map, q, NB, p, out);
+    }
+    finite
 }
 
 #[cfg(test)]
