@@ -2,6 +2,7 @@
 
 import pathlib
 import shutil
+import subprocess
 import threading
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 import pointst3r
 
 from conftest import CLIP, ROOT, run_cli
+from conftest import cli as cli_path
 
 
 def test_default_model_is_found():
@@ -295,3 +297,8 @@ def test_viterbi_decode_equals_the_cli(tmp_path, clip_frames, clip_queries):
             "--decode", "viterbi", "--viterbi-occluded-motion", "0", "--out", out3)
     free = pointst3r.Tracker(threads=2, decode="viterbi", viterbi_occluded_motion=0.0)
     np.testing.assert_array_equal(free.track(video, clip_queries)[0], np.load(out3)["tracks"])
+    bad = subprocess.run([str(cli_path()), "track", "--frames", str(frames), "--grid", "2", "--decode",
+                          "viterbi", "--viterbi-occluded-motion", "2", "--out", tmp_path / "bad.npz"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "--viterbi-occluded-motion 2 is not in 0..=1" in bad.stderr
+    assert not (tmp_path / "bad.npz").exists()

@@ -77,7 +77,12 @@ impl DecodeArgs {
                     occluded_motion: self.viterbi_occluded_motion,
                 };
                 if let Err(e) = p.validate() {
-                    bail!("--viterbi-{}", e.trim_start_matches("viterbi "));
+                    // "viterbi sigma -1 ..." -> "--viterbi-sigma -1 ...".
+                    let e = e.trim_start_matches("viterbi ");
+                    bail!(
+                        "--viterbi-{}",
+                        e.replacen("occluded motion", "occluded-motion", 1)
+                    );
                 }
                 Decode::Viterbi(p)
             }
