@@ -198,6 +198,69 @@ unsafe fn blocked512<const NB: usize>(map: &DescMap, q: &[f32], out: &mut [f32])
     finite
 }
 
+/// Each column's largest score over rows `rows` of a `w`-wide score map, into `cols` (`w`
+/// values; NaN ignored, `-inf` where a column has none): the peak search's first pass. Plain
+/// element-wise code compiled once per ISA so it runs 16 (AVX-512) or 8 (AVX2) columns an
+/// instruction instead of the baseline's 4; `if v > c { v } else { c }` is `maxps`'s own
+/// rule, so every width gives the same bits (tested).
+pub fn column_maxima(
+    isa: Isa,
+    scores: &[f32],
+    w: usize,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
+    assert!(cols.len() == w && rows.end * w <= scores.len());
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => {
+            debug_assert!(is_x86_feature_detected!("avx512f"));
+            // SAFETY: `Isa::Avx512` is only detected (or chosen by a test from
+            // `Isa::supported`) where the CPU reports AVX-512F.
+            unsafe { column_maxima_avx512(scores, w, rows, cols) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => {
+            debug_assert!(is_x86_feature_detected!("avx2"));
+            // SAFETY: `Isa::Avx2Fma` is only detected where the CPU reports AVX2 and FMA.
+            unsafe { column_maxima_avx2(scores, w, rows, cols) }
+        }
+        _ => column_maxima_body(scores, w, rows, cols),
+    }
+}
+
+#[inline(always)]
+fn column_maxima_body(scores: &[f32], w: usize, rows: std::ops::Range<usize>, cols: &mut [f32]) {
+    cols.fill(f32::NEG_INFINITY);
+    for y in rows {
+        for (c, &v) in cols.iter_mut().zip(&scores[y * w..(y + 1) * w]) {
+            *c = if v > *c { v } else { *c };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn column_maxima_avx512(
+    scores: &[f32],
+    w: usize,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
+    column_maxima_body(scores, w, rows, cols)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn column_maxima_avx2(
+    scores: &[f32],
+    w: usize,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
+    column_maxima_body(scores, w, rows, cols)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -248,6 +311,37 @@ mod tests {
                     assert_eq!(bits(&b), bits(&want), "blocked by {v}, nb {nb}");
                 }
                 assert_eq!(want[3], 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn column_maxima_are_the_scalar_bits_on_every_isa() {
+        let (w, h) = (37usize, 11usize);
+        let mut scores = noise(w * h, 5);
+        // NaN, infinities, signed zeros and a column of NaN only.
+        scores[3] = f32::NAN;
+        scores[w + 4] = f32::INFINITY;
+        scores[2 * w + 5] = f32::NEG_INFINITY;
+        scores[6] = 0.0;
+        scores[w + 6] = -0.0;
+        for y in 0..h {
+            scores[y * w + 9] = f32::NAN;
+        }
+        for rows in [0..h, 2..7, 4..5, 3..3] {
+            let mut want = vec![0.0f32; w];
+            column_maxima_body(&scores, w, rows.clone(), &mut want);
+            for &isa in &Isa::supported() {
+                let mut got = vec![1.0f32; w];
+                column_maxima(isa, &scores, w, rows.clone(), &mut got);
+                assert_eq!(bits(&got), bits(&want), "{} rows {rows:?}", isa.name());
+            }
+            if !rows.is_empty() {
+                assert_eq!(
+                    want[9],
+                    f32::NEG_INFINITY,
+                    "a NaN-only column has no maximum"
+                );
             }
         }
     }

@@ -19,6 +19,8 @@
 mod kernels;
 mod maps;
 
+pub use maps::column_maxima;
+
 use crate::error::{Error, Result};
 
 /// Queries per block: the map streams from memory once per block.

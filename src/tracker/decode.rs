@@ -20,6 +20,8 @@
 //! ([`viterbi_chain`] over the whole video) or streaming ([`LagChains`]: fixed-lag smoothing,
 //! the same recurrence run frame by frame, each frame final a fixed number of frames later).
 
+use crate::matcher::{column_maxima, Isa};
+
 /// Frame width the motion scale (`sigma`, `cap`) is given at.
 pub const REFERENCE_WIDTH: f32 = 256.0;
 
@@ -468,7 +470,7 @@ pub fn peaks(scores: &[f32], w: usize, h: usize, k: usize, out: &mut Vec<(u32, f
 /// is skipped whole. Which blocks go first changes only the speed, never the result
 /// (insertion orders by score, then index). Buffers are sized by [`PeakSearch::new`]; a search
 /// allocates nothing.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct PeakSearch {
     /// Per band of rows: each column's largest score (NaN ignored; -inf when none).
     cols: Vec<f32>,
@@ -476,6 +478,15 @@ pub struct PeakSearch {
     blocks: Vec<f32>,
     /// Histogram of the finite block maxima.
     bins: Vec<u32>,
+    /// Instruction set of the first pass ([`column_maxima`]).
+    isa: Isa,
+}
+
+impl Default for PeakSearch {
+    /// Empty buffers (they grow to the first map searched).
+    fn default() -> Self {
+        Self::new(0, 0)
+    }
 }
 
 impl PeakSearch {
@@ -492,6 +503,7 @@ impl PeakSearch {
             cols: vec![f32::NEG_INFINITY; bands * w],
             blocks: vec![f32::NEG_INFINITY; bands * w.div_ceil(Self::BLOCK)],
             bins: vec![0; Self::BINS],
+            isa: Isa::detect(),
         }
     }
 
@@ -522,12 +534,7 @@ impl PeakSearch {
         let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
         for band in 0..bands {
             let cols = &mut self.cols[band * w..(band + 1) * w];
-            cols.fill(f32::NEG_INFINITY);
-            for y in band * B..((band + 1) * B).min(h) {
-                for (c, &v) in cols.iter_mut().zip(&scores[y * w..(y + 1) * w]) {
-                    *c = if v > *c { v } else { *c };
-                }
-            }
+            column_maxima(self.isa, scores, w, band * B..((band + 1) * B).min(h), cols);
             for (g, block) in cols.chunks(B).enumerate() {
                 let m = block
                     .iter()
