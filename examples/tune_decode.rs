@@ -8,8 +8,11 @@
 //! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG][,occ=O] ...]
 //! ```
 //!
-//! `TUNE_REFINE=1` tracks with sub-pixel refinement (`track --refine`). A fifth value scores the streaming decoder with that fixed lag (`track --lag`), simulated
-//! over the same candidates frame by frame (`PointTracker::tracks_decoded_lag`).
+//! A fifth value (or `lag=L`) scores the streaming decoder with that fixed lag (`track
+//! --lag`), simulated over the same candidates frame by frame
+//! (`PointTracker::tracks_decoded_lag`); `occ=O` charges steps across frames the visibility
+//! head calls occluded O times the motion cost (without it: 0, free, the 2026-12-17
+//! decoding). `TUNE_REFINE=1` tracks with sub-pixel refinement (`track --refine`).
 //!
 //! Writes `OUT_DIR/decode_<i>.npz` (the predictions, `pointst3r eval --predictions` layout)
 //! and prints one row per decoding: delta_avg, AJ, OA, < 1 / < 2 px, and the dynamic /

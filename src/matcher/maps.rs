@@ -5,9 +5,10 @@
 //! [`Matcher::top_k`](super::Matcher::top_k), bit for bit.
 //!
 //! One generic body, register-blocked over `V` pixels by the block's queries (8 pixels for
-//! AVX2 and NEON, 16 for AVX-512) so the compiler vectorises across pixels and keeps every
-//! accumulator in a register; compiled once per ISA (`target_feature`), with the per-pixel
-//! scalar reference beside it. Every variant gives the scalar reference's bits (tested).
+//! AVX2 and NEON) so the compiler vectorises across pixels and keeps every accumulator in a
+//! register, compiled once per ISA (`target_feature`); AVX-512 has the same operations in
+//! intrinsics (16 pixels a `zmm`: LLVM does not vectorise the generic body at that width).
+//! The per-pixel scalar reference is beside them; every variant gives its bits (tested).
 
 use super::{DescMap, Isa, BLOCK};
 
