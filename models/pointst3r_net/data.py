@@ -28,6 +28,10 @@ class DataError(ValueError):
 CORRESPONDENCE_RELATIVE = 0.03
 CORRESPONDENCE_ABSOLUTE = 0.01
 
+# the first field of a photograph pair's `meta` (planes.py; losses.py gives such pairs all their
+# positives as static matches)
+PHOTO_META_PREFIX = "photo:"
+
 REQUIRED_KEYS = ("intrinsics", "extrinsics_w2c", "depth", "object_id", "object_poses")
 
 

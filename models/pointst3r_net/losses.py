@@ -20,6 +20,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .data import PHOTO_META_PREFIX
+
 
 @dataclass
 class LossConfig:
@@ -169,8 +171,10 @@ def matching_loss(pred, batch, cfg: LossConfig, rng: np.random.Generator, proj=N
             t2 = batch["teach2"][b].reshape(HW, -1)
             q = torch.as_tensor(rng.choice(HW, min(cfg.distill_queries, HW), replace=False), device=d1.device)
             dist.append(distill_loss(d1[b], d2[b], t1, t2, q, cfg.distill_temperature, cfg.distill_teacher_temperature))
-        m1, m2, md, pick = sample_matches(batch["m1"][b], batch["m2"][b], batch["mdyn"][b], cfg.npos, cfg.dyn_ratio,
-                                          rng)
+        # a photograph on a plane (planes.py) has only static matches: its whole budget goes to them
+        photo = str(batch["meta"][b][0]).startswith(PHOTO_META_PREFIX) if "meta" in batch else False
+        m1, m2, md, pick = sample_matches(batch["m1"][b], batch["m2"][b], batch["mdyn"][b], cfg.npos,
+                                          0.0 if photo else cfg.dyn_ratio, rng)
         if len(m1) == 0:
             continue
         if cfg.w_dense > 0:

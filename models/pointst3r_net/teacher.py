@@ -33,6 +33,7 @@ from .data import DataError, SynthDataset
 from .export import sha256_file
 
 TEACH_FORMAT = "pointst3r-teacher"
+PHOTO_TEACH_FORMAT = "pointst3r-photo-teacher"
 
 
 class XFeatTeacher:
@@ -219,10 +220,77 @@ def sample_teacher(tmap: np.ndarray, stride: float, box, out_w: int, out_h: int)
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
 
 
+def write_photo_teacher(photos, weights_dir, teacher="disk", width=512, channels=24, out=None, pca_photos=32,
+                        progress=True) -> dict:
+    """The teacher on each photograph of a folder (`train --photos`), the photo first scaled
+    down to at most `width` pixels wide (about the scale the plane views see it at), PCA to
+    `channels`, float16 `<out>/<photo file name>.npy` [h, w, C] at the map's own resolution,
+    and `photo_teach.json` (teacher, weights' sha256, width, PCA, the photos' names). The
+    plane renderer (`planes.PhotoPlanes(..., teacher=out)`) warps a photo's map with the photo
+    into each view: a target descriptor attached to each point of the photo, the same in both
+    views."""
+    from PIL import Image
+
+    from .planes import PhotoPlanes
+
+    planes = PhotoPlanes(photos)
+    t = TEACHERS[teacher](Path(weights_dir), 1.0)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta_path = out / "photo_teach.json"
+    names = [p.name for p in planes.paths]
+
+    def run(k):
+        img = planes.photo(k)
+        h, w = img.shape[:2]
+        if w > width:
+            img = np.asarray(Image.fromarray(img).resize((width, max(1, round(h * width / w))),
+                                                         Image.Resampling.LANCZOS))
+        return t(img[None])[0]
+
+    if meta_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("format") != PHOTO_TEACH_FORMAT or meta.get("teacher") != teacher \
+                or meta.get("width") != width or meta.get("channels") != channels:
+            raise DataError(f"{meta_path}: written for another teacher setting; use another --out")
+        mean, basis = np.asarray(meta["pca_mean"], np.float32), np.asarray(meta["pca_basis"], np.float32)
+    else:
+        rng = np.random.default_rng(0)
+        samples = []
+        for k in rng.permutation(len(names))[:pca_photos]:
+            f = run(int(k))
+            flat = f.reshape(-1, f.shape[-1])
+            samples.append(flat[rng.choice(len(flat), min(len(flat), 4096), replace=False)])
+        mean, basis, share = fit_pca(np.concatenate(samples), channels)
+        meta = {"format": PHOTO_TEACH_FORMAT, "version": 1, "teacher": teacher, "weights": t.weights.name,
+                "weights_sha256": sha256_file(t.weights), "width": width, "channels": channels,
+                "pca_variance_share": round(share, 4), "pca_mean": mean.tolist(), "pca_basis": basis.tolist()}
+    meta["photos"] = names
+    t0, n = time.time(), 0
+    for k, name in enumerate(names):
+        dst = out / (name + ".npy")
+        if dst.is_file():
+            continue
+        tmp = out / (name + ".tmp.npy")
+        np.save(tmp, ((run(k) - mean) @ basis).astype(np.float16))
+        os.replace(tmp, dst)
+        n += 1
+        if progress and (k + 1) % 10 == 0:
+            print(f"teacher {k + 1}/{len(names)} photos, {time.time() - t0:.0f} s", flush=True)
+    tmp = meta_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(meta))
+    os.replace(tmp, meta_path)
+    meta["photos_written"] = n
+    return meta
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m pointst3r_net teacher", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", help="pointst3r-synth dataset (its frames)")
+    ap.add_argument("--photos", help="instead of --data: a folder of photographs (`train --photos`), each "
+                    "scaled to at most --width pixels wide")
+    ap.add_argument("--width", type=int, default=512, help="with --photos")
     ap.add_argument("--packed")
     ap.add_argument("--weights-dir", required=True, help="folder models/tools/teachers.py wrote")
     ap.add_argument("--teacher", default="xfeat", choices=sorted(TEACHERS))
@@ -234,6 +302,13 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if (a.data is None) == (a.photos is None):
+        ap.error("give one of --data and --photos")
+    if a.photos:
+        meta = write_photo_teacher(a.photos, a.weights_dir, a.teacher, a.width, a.channels, a.out)
+        print(f"teacher {meta['teacher']} on {len(meta['photos'])} photos ({meta['photos_written']} written), PCA "
+              f"{meta['channels']} channels keep {meta['pca_variance_share']:.1%} of the variance")
+        return
     meta = write_teacher(a.data, a.packed, a.weights_dir, a.teacher, a.scale, a.channels, a.out, a.batch,
                          max_videos=a.max_videos)
     print(f"teacher {meta['teacher']} x{meta['scale']}: {meta['videos_written']} videos written, PCA "

@@ -25,6 +25,7 @@ import torch
 from .checkpoint import load_checkpoint, model_args_string, read_checkpoint, load_state_dict_into
 from .config import get_config
 from .data import SynthDataset, load_pair
+from .planes import PhotoPlanes
 from .losses import LossConfig, total_loss
 from .model import PointSt3RNet, build_model, normalise_image
 
@@ -32,12 +33,16 @@ DEFAULT_STRIDES = "10,30,50,70,90,110,130,150,170"
 
 
 def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop=None, stride_weights="linear",
-               teacher=None, shift=0.0, scale_jitter=1.0, same_frame=0.0, pools=None):
+               teacher=None, shift=0.0, scale_jitter=1.0, same_frame=0.0, pools=None, photos=None):
     """`pools` = (share, videos with teacher maps, videos without): each pair's video is drawn
-    from the first list with probability `share`, else from the second (`train --teacher-share`)."""
+    from the first list with probability `share`, else from the second (`train --teacher-share`).
+    `photos` = (share, planes.PhotoPlanes): that share of the pairs is a photograph on a plane
+    seen by two cameras instead of a video's frame pair (`train --photos`)."""
     items = []
     for b in range(batch_size):
-        if fixed is None and pools is not None:
+        if fixed is None and photos is not None and step_rng.random() < photos[0]:
+            items.append(photos[1].load_pair(step_rng, cfg.width, cfg.height, crop=crop, augment=augment))
+        elif fixed is None and pools is not None:
             share, with_maps, without = pools
             pool = with_maps if (step_rng.random() < share or not without) else without
             vid = pool[int(step_rng.integers(len(pool)))]
@@ -63,7 +68,7 @@ def make_batch(ds, step_rng, cfg, batch_size, strides, augment, fixed=None, crop
     for k in ("m1", "m2", "mdyn", "m2xy"):
         batch[k] = [it[k] for it in items]
     batch["meta"] = [it["meta"] for it in items]
-    if teacher is not None:
+    if teacher is not None or any("teach1" in it for it in items):
         # per item: a frame of a video without teacher maps has None (no distillation term)
         for k in ("teach1", "teach2"):
             batch[k] = [torch.from_numpy(it[k]) if k in it else None for it in items]
@@ -190,6 +195,13 @@ def train(args) -> dict:
         raise SystemExit(f"error: --train-only {args.train_only!r} matches no parameter")
     net.to(device)
     params = [p for p in net.parameters() if p.requires_grad]
+    photos = None
+    if args.photos:
+        if not 0 < args.photo_share <= 1:
+            raise SystemExit(f"error: --photo-share {args.photo_share}: must be a share in (0, 1]")
+        photos = (args.photo_share, PhotoPlanes(args.photos, ds.rel, ds.abs, teacher=args.photo_teacher))
+    elif args.photo_share or args.photo_teacher:
+        raise SystemExit("error: --photo-share and --photo-teacher need --photos")
     teacher = None
     if args.teacher:
         from .teacher import TeacherMaps
@@ -198,8 +210,17 @@ def train(args) -> dict:
         if args.w_distill <= 0 and args.w_regress <= 0 and args.teacher_share is None:
             raise SystemExit("error: --teacher given but --w-distill and --w-regress are 0 and no --teacher-share: "
                              "nothing would use it")
-    elif args.w_distill > 0 or args.w_regress > 0 or args.teacher_share is not None:
-        raise SystemExit("error: --w-distill, --w-regress and --teacher-share need --teacher")
+    elif args.w_distill > 0 or args.teacher_share is not None:
+        raise SystemExit("error: --w-distill and --teacher-share need --teacher")
+    elif args.w_regress > 0 and not args.photo_teacher:
+        raise SystemExit("error: --w-regress: need --teacher or --photo-teacher")
+    # the regression's target channels: the video teacher's, the photo teacher's, both the same
+    teach_channels = teacher.channels if teacher is not None else None
+    if args.photo_teacher:
+        pc = photos[1].channels
+        if teach_channels is not None and pc != teach_channels:
+            raise SystemExit(f"error: --photo-teacher has {pc} channels, --teacher {teach_channels}: they must agree")
+        teach_channels = pc
     pools = None
     if args.teacher_share is not None:
         if not 0 <= args.teacher_share <= 1:
@@ -214,12 +235,12 @@ def train(args) -> dict:
         # a learned linear map from the student's descriptors to the teacher's channels, started
         # orthonormal (a rotation when the sizes match), trained faster than the network
         g = torch.Generator().manual_seed(args.seed)
-        proj = torch.nn.Linear(cfg.local_feat_dim, teacher.channels, bias=False)
+        proj = torch.nn.Linear(cfg.local_feat_dim, teach_channels, bias=False)
         with torch.no_grad():
             proj.weight.copy_(torch.nn.init.orthogonal_(torch.empty_like(proj.weight), generator=g))
         proj.to(device)
-    elif args.w_regress > 0 and teacher.channels != cfg.local_feat_dim:
-        raise SystemExit(f"error: --regress-proj none needs as many teacher channels ({teacher.channels}) as "
+    elif args.w_regress > 0 and teach_channels != cfg.local_feat_dim:
+        raise SystemExit(f"error: --regress-proj none needs as many teacher channels ({teach_channels}) as "
                          f"descriptor channels ({cfg.local_feat_dim})")
     groups = [{"params": params, "lr_scale": 1.0}]
     if proj is not None:
@@ -273,7 +294,7 @@ def train(args) -> dict:
         c, _ = step_plan(step, args, crop)
         b = make_batch(ds, rng, cfg, args.batch, strides, augment=(not args.no_aug) and fixed is None, fixed=fixed,
                        crop=c, stride_weights=args.stride_weights, teacher=maps_teacher, shift=args.shift,
-                       scale_jitter=args.scale_jitter, same_frame=args.same_frame, pools=pools)
+                       scale_jitter=args.scale_jitter, same_frame=args.same_frame, pools=pools, photos=photos)
         return rng, b
 
     net.train()
@@ -410,6 +431,11 @@ def build_parser():
                     help="crop steps: scale view 2's window by a factor in [1/F, F] against view 1's")
     ap.add_argument("--same-frame", type=float, default=0.0,
                     help="share of pairs whose view 2 is view 1's frame again (with --shift: pure translations)")
+    ap.add_argument("--photos", help="folder of photographs (PNG / JPEG): a share of the pairs is one of them on a "
+                    "plane seen by two cameras, with exact correspondences (pointst3r_net/planes.py)")
+    ap.add_argument("--photo-share", type=float, default=0.0, help="with --photos: the share of such pairs")
+    ap.add_argument("--photo-teacher", help="with --photos: the teacher's maps of those photographs (python -m "
+                    "pointst3r_net teacher --photos), warped into both views of each photo pair for --w-regress")
     ap.add_argument("--pointmap-every", type=int, default=1,
                     help="run the DPT pointmap heads and their regression loss every N-th step (0: never); "
                          "the other steps train matching and visibility only")

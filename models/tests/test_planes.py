@@ -1,0 +1,137 @@
+"""Photograph-on-a-plane training pairs (pointst3r_net/planes.py)."""
+import numpy as np
+import pytest
+from PIL import Image
+
+from pointst3r_net.data import DataError
+from pointst3r_net.planes import PhotoPlanes, rotation
+
+
+def _photo(path, W=320, H=240, seed=0):
+    # smooth random colours (bilinear upsampling of a coarse grid): colour is then a continuous
+    # function of position and a bilinear lookup at the exact match must reproduce it
+    g = np.random.default_rng(seed).integers(0, 256, (H // 16, W // 16, 3)).astype(np.uint8)
+    Image.fromarray(g).resize((W, H), Image.Resampling.BILINEAR).save(path)
+
+
+@pytest.fixture
+def photos(tmp_path):
+    for i in range(2):
+        _photo(tmp_path / f"p{i}.png", seed=i)
+    return PhotoPlanes(tmp_path)
+
+
+def _bilinear(img, xy):
+    """img [H,W,3] at raster-convention points xy [N,2] (pixel (x, y) covers [x, x+1))."""
+    H, W = img.shape[:2]
+    x = np.clip(xy[:, 0] - 0.5, 0, W - 1.001)
+    y = np.clip(xy[:, 1] - 0.5, 0, H - 1.001)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    im = img.astype(np.float64)
+    return ((1 - fx) * (1 - fy) * im[y0, x0] + fx * (1 - fy) * im[y0, x0 + 1] + (1 - fx) * fy * im[y0 + 1, x0]
+            + fx * fy * im[y0 + 1, x0 + 1])
+
+
+def test_rotation_is_orthonormal():
+    R = rotation(0.3, -0.2, 0.5)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(R), 1.0)
+
+
+@pytest.mark.parametrize("crop", [None, (128, 96)])
+def test_matches_land_on_the_same_colour(photos, crop):
+    """The exact sub-pixel match of every visible pixel of view 1 has view 1's colour in view 2
+    (no photometric augmentation), for small and large motions alike."""
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        tg = photos.load_pair(rng, 256, 192, crop=crop, augment=False)
+        h, w = tg["img1"].shape[:2]
+        assert (w, h) == (crop or (256, 192))
+        assert len(tg["m1"]) > 0.3 * w * h
+        assert not tg["mdyn"].any()
+        c1 = tg["img1"].reshape(-1, 3)[tg["m1"]].astype(np.float64)
+        xy = tg["m2xy"]
+        inner = (xy[:, 0] > 1) & (xy[:, 0] < w - 1) & (xy[:, 1] > 1) & (xy[:, 1] < h - 1)
+        c2 = _bilinear(tg["img2"], xy[inner])
+        err = np.abs(c1[inner] - c2).mean(axis=1)
+        assert np.median(err) < 3.0, np.median(err)
+        # m2 is the pixel that contains the exact match (m2xy is its float32 copy: 1e-3 px slack)
+        px, py = tg["m2"] % w, tg["m2"] // w
+        assert np.all((xy[:, 0] >= px - 1e-3) & (xy[:, 0] <= px + 1 + 1e-3) & (xy[:, 1] >= py - 1e-3)
+                      & (xy[:, 1] <= py + 1 + 1e-3))
+        assert tg["meta"][0].startswith("photo:")
+
+
+def test_pointmaps_lie_on_one_plane(photos):
+    """Both views' points (in camera 1) lie on a single plane: the photo's."""
+    tg = photos.load_pair(np.random.default_rng(5), 256, 192, augment=False)
+    P = np.concatenate([tg["pts1"][tg["valid1"]], tg["pts2"][tg["valid2"]]]).astype(np.float64)
+    c = P.mean(0)
+    s = np.linalg.svd(P - c, compute_uv=False)
+    assert s[2] / s[0] < 1e-4, s
+
+
+def test_errors_name_the_file(tmp_path):
+    with pytest.raises(DataError, match="not a folder"):
+        PhotoPlanes(tmp_path / "missing")
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(DataError, match="no .png"):
+        PhotoPlanes(tmp_path)
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    p = PhotoPlanes(tmp_path)
+    with pytest.raises(DataError, match="bad.png"):
+        p.load_pair(np.random.default_rng(0), 256, 192)
+    (tmp_path / "bad.png").unlink()
+    Image.new("RGB", (100, 60)).save(tmp_path / "tiny.png")
+    with pytest.raises(DataError, match="tiny.png.*smaller than"):
+        PhotoPlanes(tmp_path).load_pair(np.random.default_rng(0), 256, 192)
+
+
+def test_photo_teacher_roundtrip_and_training(photos, tmp_path, monkeypatch):
+    """The photo teacher folder (a real random-weight conv net standing in for DISK): maps at
+    the photo's scale, PCA'd; each plane pair carries both views' warped maps, equal at the
+    matches (the same photo point); a run with --w-regress on photo pairs trains and logs."""
+    from test_distill import _ConvTeacher
+    from test_train import _args
+    from synth_fixture import write_dataset
+    from pointst3r_net.teacher import TEACHERS, write_photo_teacher
+    from pointst3r_net.train import train
+
+    monkeypatch.setitem(TEACHERS, "conv", _ConvTeacher)
+    out = tmp_path / "pt"
+    meta = write_photo_teacher(photos.root, tmp_path, "conv", width=200, channels=6, out=out, progress=False)
+    assert meta["photos_written"] == 2 and meta["photos"] == ["p0.png", "p1.png"]
+    m = np.load(out / "p0.png.npy")
+    assert m.dtype == np.float16 and m.shape == (75, 100, 6)  # 200 x 150, the conv's stride 2
+    assert write_photo_teacher(photos.root, tmp_path, "conv", 200, 6, out, progress=False)["photos_written"] == 0
+    with pytest.raises(DataError, match="another teacher setting"):
+        write_photo_teacher(photos.root, tmp_path, "conv", 200, 4, out, progress=False)
+    pt = PhotoPlanes(photos.root, teacher=out)
+    tg = pt.load_pair(np.random.default_rng(1), 256, 192, augment=False)
+    t1, t2 = tg["teach1"].reshape(-1, 6), tg["teach2"]
+    assert tg["teach2"].shape == (192, 256, 6)
+    np.testing.assert_allclose(np.linalg.norm(t1[tg["m1"]], axis=1), 1, atol=1e-4)
+    # at each match, view 2's map (bilinear at the exact match) is view 1's
+    w = 256
+    xy = tg["m2xy"]
+    inner = (xy[:, 0] > 1) & (xy[:, 0] < w - 1) & (xy[:, 1] > 1) & (xy[:, 1] < 191)
+    cos = (t1[tg["m1"]][inner] * _bilinear(t2, xy[inner])).sum(1)
+    assert np.median(cos) > 0.98, np.median(cos)
+    # a folder for other photos is refused, naming the missing one
+    (photos.root / "p2.png").write_bytes((photos.root / "p0.png").read_bytes())
+    with pytest.raises(DataError, match="lacks p2.png"):
+        PhotoPlanes(photos.root, teacher=out)
+    (photos.root / "p2.png").unlink()
+    with pytest.raises(DataError, match="photo_teach.json: missing"):
+        PhotoPlanes(photos.root, teacher=tmp_path / "none")
+    # training: every pair a photo pair with its teacher maps, the regression logged
+    data = write_dataset(tmp_path / "synth", n_videos=1, T=6, W=64, H=48)
+    h = train(_args(data, tmp_path / "run", "--steps", "3", "--photos", str(photos.root), "--photo-share", "1",
+                    "--photo-teacher", str(out), "--w-regress", "1", "--w-dense", "0.1",
+                    "--dense-queries", "32"))["history"]
+    assert all(0 < x["regress"] < 2 and x["n_static"] > 0 for x in h)
+    with pytest.raises(SystemExit, match="need --photos"):
+        train(_args(data, tmp_path / "r2", "--steps", "1", "--photo-share", "0.5"))
+    with pytest.raises(SystemExit, match="--photo-share 0"):
+        train(_args(data, tmp_path / "r3", "--steps", "1", "--photos", str(photos.root)))
