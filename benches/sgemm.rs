@@ -164,11 +164,14 @@ fn bench_int8(cr: &mut Criterion) {
         let ws: Vec<f32> = vec![0.01; n];
         let wf: Vec<f32> = w8.iter().map(|&v| f32::from(v) * 0.01).collect();
         let mut y = vec![0f32; m * n];
-        if Isa::detect() == Isa::Avx512 {
+        // our f32 kernel on the dequantised weights, where it runs (AVX-512, AVX2 + FMA): the
+        // line the int8 kernels must beat
+        let fisa = Isa::detect();
+        if matches!(fisa, Isa::Avx512 | Isa::Avx2) {
             let pb = PackedB::new(&wf, k, n);
             let mut scratch = Vec::new();
-            g.bench_function(BenchmarkId::new("f32", &id), |b| {
-                b.iter(|| sgemm_packed(Isa::Avx512, &x, &pb, &mut y, m, &mut scratch))
+            g.bench_function(BenchmarkId::new(format!("f32-{}", fisa.name()), &id), |b| {
+                b.iter(|| sgemm_packed(fisa, &x, &pb, &mut y, m, &mut scratch))
             });
         }
         let q: Vec<i8> = x.iter().map(|v| (v * 254.0) as i8).collect();

@@ -362,7 +362,7 @@ pub fn gemm_packed(ap: &[u8], m: usize, w: &PackedI8, scales: &[f32], y: &mut [f
 
 /// `qops::DynQuant`'s quantisation of `x [m, k]` (per row, or over the whole tensor) straight
 /// into [`pack_rows`]'s layout for `isa`, in one pass per row: the same bytes and scales as
-/// `quantize_rows` followed by `pack_rows` (tested). AVX-512 where the CPU has it.
+/// `quantize_rows` followed by `pack_rows` (tested). AVX-512 or AVX2 where the CPU has it.
 pub fn quantize_pack(
     isa: I8Isa,
     x: &[f32],
@@ -383,6 +383,24 @@ pub fn quantize_pack(
         // SAFETY: AVX-512F/BW are present (checked just above).
         return unsafe { x86::quantize_pack_avx512(isa, x, m, k, per_token, scales, out) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { x86::quantize_pack_avx2(isa, x, m, k, per_token, scales, out) };
+    }
+    quantize_pack_scalar(isa, x, m, k, per_token, scales, out);
+}
+
+/// The reference of [`quantize_pack`]: `quantize_rows` then [`pack_rows`].
+fn quantize_pack_scalar(
+    isa: I8Isa,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    per_token: bool,
+    scales: &mut Vec<f32>,
+    out: &mut Vec<u8>,
+) {
     let mut q = vec![0i8; x.len()];
     scales.clear();
     scales.resize(if per_token { m } else { 1 }, 0.0);
@@ -521,6 +539,104 @@ mod x86 {
                     }
                 }
                 for kk in n16..k {
+                    let v = ((src[kk] / s) + ROUND_MAGIC) - ROUND_MAGIC;
+                    let q = v.clamp(-127.0, 127.0) as i8;
+                    block[((kk / 4) * mr + r) * 4 + kk % 4] = (q as u8) ^ 0x80;
+                }
+                for kk in k..kq * 4 {
+                    block[((kk / 4) * mr + r) * 4 + kk % 4] = 128;
+                }
+            }
+        }
+    }
+
+    /// [`super::quantize_pack`] with 256-bit vectors: the same arithmetic as the scalar
+    /// reference (a division by the scale, the magic-number round half to even, the clamp),
+    /// so the same bytes and scales (tested against it), with no intermediate buffer.
+    ///
+    /// # Safety
+    /// AVX2 must be available.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn quantize_pack_avx2(
+        isa: super::I8Isa,
+        x: &[f32],
+        m: usize,
+        k: usize,
+        per_token: bool,
+        scales: &mut Vec<f32>,
+        out: &mut Vec<u8>,
+    ) {
+        use super::super::quant::ROUND_MAGIC;
+        let (mr, kq) = (isa.mr(), k.div_ceil(4));
+        assert_eq!(x.len(), m * k);
+        // `max |v|` as the scalar reference folds it: a NaN never wins (the running maximum
+        // is `max_ps`'s second operand, which it returns when the first is NaN).
+        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+        let abs_max = |v: &[f32]| -> f32 {
+            let n8 = v.len() / 8 * 8;
+            let mut acc = _mm256_setzero_ps();
+            for i in (0..n8).step_by(8) {
+                // SAFETY: i + 8 <= n8 <= v.len().
+                let a = _mm256_and_ps(unsafe { _mm256_loadu_ps(v.as_ptr().add(i)) }, abs_mask);
+                acc = _mm256_max_ps(a, acc);
+            }
+            let mut lanes = [0f32; 8];
+            // SAFETY: 8 f32.
+            unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+            lanes.iter().chain(&v[n8..]).fold(0f32, |m, &a| {
+                let a = a.abs();
+                if a > m {
+                    a
+                } else {
+                    m
+                }
+            })
+        };
+        scales.clear();
+        if per_token {
+            scales.extend(
+                x.chunks_exact(k.max(1))
+                    .map(|r| abs_max(r).max(1e-12) / 127.0),
+            );
+            scales.resize(m, 1e-12 / 127.0);
+        } else {
+            scales.push(abs_max(x).max(1e-12) / 127.0);
+        }
+        let blocks = m.div_ceil(mr);
+        out.clear();
+        out.resize(blocks * kq * mr * 4, 0);
+        if k == 0 || m == 0 {
+            return;
+        }
+        let magic = _mm256_set1_ps(ROUND_MAGIC);
+        let (lo, hi) = (_mm256_set1_ps(-127.0), _mm256_set1_ps(127.0));
+        let flip = _mm_set1_epi8(-128);
+        let n8 = k / 8 * 8;
+        for (b, block) in out.chunks_exact_mut(kq * mr * 4).enumerate() {
+            for r in 0..mr {
+                let row = (b * mr + r).min(m - 1);
+                let s = if per_token { scales[row] } else { scales[0] };
+                let src = &x[row * k..(row + 1) * k];
+                let sv = _mm256_set1_ps(s);
+                for i in (0..n8).step_by(8) {
+                    // SAFETY: i + 8 <= n8 <= k = src.len().
+                    let v = unsafe { _mm256_loadu_ps(src.as_ptr().add(i)) };
+                    let rq = _mm256_sub_ps(_mm256_add_ps(_mm256_div_ps(v, sv), magic), magic);
+                    // Integral and in [-127, 127] after the clamp: exact conversions, and the
+                    // saturating packs to i16 and i8 change nothing.
+                    let qi = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(rq, lo), hi));
+                    let w16 = _mm_packs_epi32(
+                        _mm256_castsi256_si128(qi),
+                        _mm256_extracti128_si256::<1>(qi),
+                    );
+                    let bytes = _mm_xor_si128(_mm_packs_epi16(w16, w16), flip);
+                    let two = _mm_cvtsi128_si64(bytes) as u64;
+                    for (j, qd) in [two as u32, (two >> 32) as u32].iter().enumerate() {
+                        let at = ((i / 4 + j) * mr + r) * 4;
+                        block[at..at + 4].copy_from_slice(&qd.to_ne_bytes());
+                    }
+                }
+                for kk in n8..k {
                     let v = ((src[kk] / s) + ROUND_MAGIC) - ROUND_MAGIC;
                     let q = v.clamp(-127.0, 127.0) as i8;
                     block[((kk / 4) * mr + r) * 4 + kk % 4] = (q as u8) ^ 0x80;
@@ -844,7 +960,15 @@ mod tests {
     /// `pack_rows`, for row counts and widths off the block and vector sizes.
     #[test]
     fn quantize_pack_matches_quantize_then_pack() {
-        for (m, k) in [(1, 1), (5, 7), (13, 33), (24, 128), (25, 290)] {
+        for (m, k) in [
+            (1, 1),
+            (5, 7),
+            (13, 33),
+            (24, 128),
+            (25, 290),
+            (3, 8),
+            (2, 17),
+        ] {
             let x: Vec<f32> = noise_f32(m * k, (m + k) as u32)
                 .iter()
                 .map(|v| (v - 1.5) * 3.0)
@@ -862,6 +986,41 @@ mod tests {
                     quantize_pack(isa, &x, m, k, per_token, &mut s2, &mut p2);
                     assert_eq!(s1, s2, "{m}x{k} {per_token} {isa:?}");
                     assert_eq!(p1, p2, "{m}x{k} {per_token} {isa:?}");
+                    // each SIMD implementation on its own, whatever the dispatch picks here
+                    #[cfg(target_arch = "x86_64")]
+                    {
+                        type Imp = unsafe fn(
+                            I8Isa,
+                            &[f32],
+                            usize,
+                            usize,
+                            bool,
+                            &mut Vec<f32>,
+                            &mut Vec<u8>,
+                        );
+                        let imps: [(&str, bool, Imp); 2] = [
+                            (
+                                "avx512",
+                                std::arch::is_x86_feature_detected!("avx512bw"),
+                                x86::quantize_pack_avx512,
+                            ),
+                            (
+                                "avx2",
+                                std::arch::is_x86_feature_detected!("avx2"),
+                                x86::quantize_pack_avx2,
+                            ),
+                        ];
+                        for (name, ok, imp) in imps {
+                            if !ok {
+                                continue;
+                            }
+                            let (mut s3, mut p3) = (Vec::new(), Vec::new());
+                            // SAFETY: the CPU has the implementation's features (checked).
+                            unsafe { imp(isa, &x, m, k, per_token, &mut s3, &mut p3) };
+                            assert_eq!(s1, s3, "{name} {m}x{k} {per_token} {isa:?}");
+                            assert_eq!(p1, p3, "{name} {m}x{k} {per_token} {isa:?}");
+                        }
+                    }
                 }
             }
         }
