@@ -135,3 +135,44 @@ def test_photo_teacher_roundtrip_and_training(photos, tmp_path, monkeypatch):
         train(_args(data, tmp_path / "r2", "--steps", "1", "--photo-share", "0.5"))
     with pytest.raises(SystemExit, match="--photo-share 0"):
         train(_args(data, tmp_path / "r3", "--steps", "1", "--photos", str(photos.root)))
+
+
+def test_photo_probe_scores_a_known_answer(photos, tmp_path):
+    """tools/photo_probe.py: the pairs' truth is view 1's exact match (m2xy) in pixel-index
+    coordinates, and a describer that matches every grid point to its true pixel scores
+    100 % within 1 px, one that never moves scores the motion."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("photo_probe", Path(__file__).parents[1] / "tools" / "photo_probe.py")
+    pp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pp)
+    pairs = pp.make_pairs(photos, 256, 192, n=3, seed=0, step=16)
+    for img1, img2, q, truth in pairs:
+        assert img1.shape == (192, 256, 3) and len(q) > 50
+        assert np.all(q % 16 == 8)
+    # an oracle: view 1's grid pixels get one-hot descriptors, placed in view 2 at the pixel
+    # that holds each one's true match
+    it = iter(pairs)
+
+    def oracle(img1, img2):
+        _, _, q, truth = next(it)
+        d1 = np.zeros((192, 256, len(q)), np.float32)
+        d2 = np.zeros_like(d1)
+        t = np.clip(np.round(truth).astype(int), 0, [255, 191])
+        for i, ((x, y), (tx, ty)) in enumerate(zip(q.astype(int), t)):
+            d1[y, x, i] = 1
+            d2[ty, tx, i] = 1
+        return d1, d2
+
+    r = pp.probe(oracle, pairs)
+    assert r["lt1"] == 1.0 and r["points"] == sum(len(p[2]) for p in pairs)
+    it = iter(pairs)
+
+    def still(img1, img2):
+        d1, _ = oracle(img1, img2)
+        return d1, d1
+
+    s = pp.probe(still, pairs)
+    motion = np.concatenate([np.linalg.norm(t - q, axis=1) for _, _, q, t in pairs])
+    assert np.isclose(s["median"], np.median(motion), atol=1e-4)

@@ -98,6 +98,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--plot", help="PNG: within 2 / 8 px against the training pairs of each checkpoint (snapshots "
+                    "carry `pairs`; others count as 0), one line per run folder")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg = get_config(a.config)
@@ -126,6 +128,44 @@ def main(argv=None):
         print(f"| {ck} | " + " | ".join(cells) + f" | {r['median']:.2f} | {r['points']} |", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
+    if a.plot:
+        plot(out, a.plot)
+
+
+def plot(results: dict, path: str):
+    """One line per run folder (a checkpoint without `pairs`, e.g. an imported bundle, is the
+    common start at 0 pairs of every line; a teacher is a horizontal line)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs, start, flat = {}, None, {}
+    for ck, r in results.items():
+        if ck in ("disk", "xfeat"):
+            flat[ck] = r
+            continue
+        pairs = torch.load(ck, map_location="cpu", weights_only=True).get("pairs")
+        if pairs is None:
+            start = r
+            continue
+        runs.setdefault(Path(ck).parent.name, []).append((int(pairs), r))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, key, title in ((axes[0], "lt2", "within 2 px"), (axes[1], "lt8", "within 8 px")):
+        for i, (name, pts) in enumerate(sorted(runs.items())):
+            pts = sorted(pts, key=lambda p: p[0])
+            if start is not None:
+                pts = [(0, start)] + pts
+            ax.plot([p for p, _ in pts], [100 * r[key] for _, r in pts], "o-", color=f"C{i}", label=name)
+        for j, (name, r) in enumerate(flat.items()):
+            ax.axhline(100 * r[key], color="k", ls=":" if j else "--", label=f"{name} (pretrained)")
+        ax.set_xlabel("training pairs")
+        ax.set_ylabel(f"% of points {title}")
+        ax.set_title(f"photo probe: {title}")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
 
 
 if __name__ == "__main__":
