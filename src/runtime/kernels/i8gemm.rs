@@ -460,10 +460,14 @@ mod x86 {
         unsafe { (ap.as_ptr().add((q * mr + r) * 4) as *const i32).read_unaligned() }
     }
 
-    /// # Safety
-    /// AVX-512F and AVX-512BW must be available.
-    #[target_feature(enable = "avx512f,avx512bw")]
-    pub unsafe fn quantize_pack_avx512(
+    /// What every ISA's [`super::quantize_pack`] shares (inlined into each, so the closures
+    /// compile with its features): the scales, the output's layout and the scalar tails.
+    /// Vectors are `4 * Q` values; `abs_lanes(v)` folds the whole vectors of `v` into lane
+    /// maxima of `|v|` (the rest of the 16 lanes zero), `quantize(src, s)` quantises one
+    /// vector by the scale `s` into `Q` quads of `u = q + 128`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn quantize_pack_with<const Q: usize>(
         isa: super::I8Isa,
         x: &[f32],
         m: usize,
@@ -471,31 +475,27 @@ mod x86 {
         per_token: bool,
         scales: &mut Vec<f32>,
         out: &mut Vec<u8>,
+        abs_lanes: impl Fn(&[f32]) -> [f32; 16],
+        quantize: impl Fn(&[f32], f32) -> [u32; 4],
     ) {
         use super::super::quant::ROUND_MAGIC;
-        let (mr, kq) = (isa.mr(), k.div_ceil(4));
+        let (w, mr, kq) = (4 * Q, isa.mr(), k.div_ceil(4));
         assert_eq!(x.len(), m * k);
-        // `max |v|` as the scalar reference folds it: a NaN never wins (the running
+        // `max |v|` as the scalar reference folds it: a NaN never wins (the SIMD running
         // maximum is `max_ps`'s second operand, which it returns when the first is NaN).
         let abs_max = |v: &[f32]| -> f32 {
-            let n16 = v.len() / 16 * 16;
-            let mut acc = _mm512_setzero_ps();
-            for i in (0..n16).step_by(16) {
-                // SAFETY: i + 16 <= n16 <= v.len().
-                let a = _mm512_abs_ps(unsafe { _mm512_loadu_ps(v.as_ptr().add(i)) });
-                acc = _mm512_max_ps(a, acc);
-            }
-            let mut lanes = [0f32; 16];
-            // SAFETY: 16 f32.
-            unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
-            lanes.iter().chain(&v[n16..]).fold(0f32, |m, &a| {
-                let a = a.abs();
-                if a > m {
-                    a
-                } else {
-                    m
-                }
-            })
+            let nv = v.len() / w * w;
+            abs_lanes(&v[..nv])
+                .iter()
+                .chain(&v[nv..])
+                .fold(0f32, |m, &a| {
+                    let a = a.abs();
+                    if a > m {
+                        a
+                    } else {
+                        m
+                    }
+                })
         };
         scales.clear();
         if per_token {
@@ -513,32 +513,20 @@ mod x86 {
         if k == 0 || m == 0 {
             return;
         }
-        let magic = _mm512_set1_ps(ROUND_MAGIC);
-        let (lo, hi) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
-        let flip = _mm_set1_epi8(-128);
-        let n16 = k / 16 * 16;
+        let nv = k / w * w;
         for (b, block) in out.chunks_exact_mut(kq * mr * 4).enumerate() {
             for r in 0..mr {
                 let row = (b * mr + r).min(m - 1);
                 let s = if per_token { scales[row] } else { scales[0] };
                 let src = &x[row * k..(row + 1) * k];
-                let sv = _mm512_set1_ps(s);
-                for i in (0..n16).step_by(16) {
-                    // SAFETY: i + 16 <= n16 <= k = src.len().
-                    let v = unsafe { _mm512_loadu_ps(src.as_ptr().add(i)) };
-                    let rq = _mm512_sub_ps(_mm512_add_ps(_mm512_div_ps(v, sv), magic), magic);
-                    // Integral and in [-127, 127] after the clamp: exact conversions.
-                    let qi = _mm512_cvtps_epi32(_mm512_min_ps(_mm512_max_ps(rq, lo), hi));
-                    let bytes = _mm_xor_si128(_mm512_cvtepi32_epi8(qi), flip);
-                    let mut quads = [0u32; 4];
-                    // SAFETY: `quads` holds 16 bytes.
-                    unsafe { _mm_storeu_si128(quads.as_mut_ptr() as *mut __m128i, bytes) };
-                    for (j, qd) in quads.iter().enumerate() {
+                for i in (0..nv).step_by(w) {
+                    let quads = quantize(&src[i..i + w], s);
+                    for (j, qd) in quads.iter().take(Q).enumerate() {
                         let at = ((i / 4 + j) * mr + r) * 4;
                         block[at..at + 4].copy_from_slice(&qd.to_ne_bytes());
                     }
                 }
-                for kk in n16..k {
+                for kk in nv..k {
                     let v = ((src[kk] / s) + ROUND_MAGIC) - ROUND_MAGIC;
                     let q = v.clamp(-127.0, 127.0) as i8;
                     block[((kk / 4) * mr + r) * 4 + kk % 4] = (q as u8) ^ 0x80;
@@ -548,6 +536,54 @@ mod x86 {
                 }
             }
         }
+    }
+
+    /// [`super::quantize_pack`] with 512-bit vectors.
+    ///
+    /// # Safety
+    /// AVX-512F and AVX-512BW must be available.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub unsafe fn quantize_pack_avx512(
+        isa: super::I8Isa,
+        x: &[f32],
+        m: usize,
+        k: usize,
+        per_token: bool,
+        scales: &mut Vec<f32>,
+        out: &mut Vec<u8>,
+    ) {
+        use super::super::quant::ROUND_MAGIC;
+        let magic = _mm512_set1_ps(ROUND_MAGIC);
+        let (lo, hi) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
+        let flip = _mm_set1_epi8(-128);
+        let abs_lanes = |v: &[f32]| -> [f32; 16] {
+            let mut acc = _mm512_setzero_ps();
+            for i in (0..v.len()).step_by(16) {
+                // SAFETY: v holds whole vectors of 16.
+                let a = _mm512_abs_ps(unsafe { _mm512_loadu_ps(v.as_ptr().add(i)) });
+                acc = _mm512_max_ps(a, acc);
+            }
+            let mut lanes = [0f32; 16];
+            // SAFETY: 16 f32.
+            unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
+            lanes
+        };
+        let quantize = |src: &[f32], s: f32| -> [u32; 4] {
+            // SAFETY: src holds 16 f32 (one vector).
+            let v = unsafe { _mm512_loadu_ps(src.as_ptr()) };
+            let rq = _mm512_sub_ps(
+                _mm512_add_ps(_mm512_div_ps(v, _mm512_set1_ps(s)), magic),
+                magic,
+            );
+            // Integral and in [-127, 127] after the clamp: exact conversions.
+            let qi = _mm512_cvtps_epi32(_mm512_min_ps(_mm512_max_ps(rq, lo), hi));
+            let bytes = _mm_xor_si128(_mm512_cvtepi32_epi8(qi), flip);
+            let mut quads = [0u32; 4];
+            // SAFETY: `quads` holds 16 bytes.
+            unsafe { _mm_storeu_si128(quads.as_mut_ptr() as *mut __m128i, bytes) };
+            quads
+        };
+        quantize_pack_with::<4>(isa, x, m, k, per_token, scales, out, abs_lanes, quantize);
     }
 
     /// [`super::quantize_pack`] with 256-bit vectors: the same arithmetic as the scalar
@@ -567,85 +603,41 @@ mod x86 {
         out: &mut Vec<u8>,
     ) {
         use super::super::quant::ROUND_MAGIC;
-        let (mr, kq) = (isa.mr(), k.div_ceil(4));
-        assert_eq!(x.len(), m * k);
-        // `max |v|` as the scalar reference folds it: a NaN never wins (the running maximum
-        // is `max_ps`'s second operand, which it returns when the first is NaN).
-        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
-        let abs_max = |v: &[f32]| -> f32 {
-            let n8 = v.len() / 8 * 8;
-            let mut acc = _mm256_setzero_ps();
-            for i in (0..n8).step_by(8) {
-                // SAFETY: i + 8 <= n8 <= v.len().
-                let a = _mm256_and_ps(unsafe { _mm256_loadu_ps(v.as_ptr().add(i)) }, abs_mask);
-                acc = _mm256_max_ps(a, acc);
-            }
-            let mut lanes = [0f32; 8];
-            // SAFETY: 8 f32.
-            unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
-            lanes.iter().chain(&v[n8..]).fold(0f32, |m, &a| {
-                let a = a.abs();
-                if a > m {
-                    a
-                } else {
-                    m
-                }
-            })
-        };
-        scales.clear();
-        if per_token {
-            scales.extend(
-                x.chunks_exact(k.max(1))
-                    .map(|r| abs_max(r).max(1e-12) / 127.0),
-            );
-            scales.resize(m, 1e-12 / 127.0);
-        } else {
-            scales.push(abs_max(x).max(1e-12) / 127.0);
-        }
-        let blocks = m.div_ceil(mr);
-        out.clear();
-        out.resize(blocks * kq * mr * 4, 0);
-        if k == 0 || m == 0 {
-            return;
-        }
         let magic = _mm256_set1_ps(ROUND_MAGIC);
         let (lo, hi) = (_mm256_set1_ps(-127.0), _mm256_set1_ps(127.0));
         let flip = _mm_set1_epi8(-128);
-        let n8 = k / 8 * 8;
-        for (b, block) in out.chunks_exact_mut(kq * mr * 4).enumerate() {
-            for r in 0..mr {
-                let row = (b * mr + r).min(m - 1);
-                let s = if per_token { scales[row] } else { scales[0] };
-                let src = &x[row * k..(row + 1) * k];
-                let sv = _mm256_set1_ps(s);
-                for i in (0..n8).step_by(8) {
-                    // SAFETY: i + 8 <= n8 <= k = src.len().
-                    let v = unsafe { _mm256_loadu_ps(src.as_ptr().add(i)) };
-                    let rq = _mm256_sub_ps(_mm256_add_ps(_mm256_div_ps(v, sv), magic), magic);
-                    // Integral and in [-127, 127] after the clamp: exact conversions, and the
-                    // saturating packs to i16 and i8 change nothing.
-                    let qi = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(rq, lo), hi));
-                    let w16 = _mm_packs_epi32(
-                        _mm256_castsi256_si128(qi),
-                        _mm256_extracti128_si256::<1>(qi),
-                    );
-                    let bytes = _mm_xor_si128(_mm_packs_epi16(w16, w16), flip);
-                    let two = _mm_cvtsi128_si64(bytes) as u64;
-                    for (j, qd) in [two as u32, (two >> 32) as u32].iter().enumerate() {
-                        let at = ((i / 4 + j) * mr + r) * 4;
-                        block[at..at + 4].copy_from_slice(&qd.to_ne_bytes());
-                    }
-                }
-                for kk in n8..k {
-                    let v = ((src[kk] / s) + ROUND_MAGIC) - ROUND_MAGIC;
-                    let q = v.clamp(-127.0, 127.0) as i8;
-                    block[((kk / 4) * mr + r) * 4 + kk % 4] = (q as u8) ^ 0x80;
-                }
-                for kk in k..kq * 4 {
-                    block[((kk / 4) * mr + r) * 4 + kk % 4] = 128;
-                }
+        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+        let abs_lanes = |v: &[f32]| -> [f32; 16] {
+            let mut acc = _mm256_setzero_ps();
+            for i in (0..v.len()).step_by(8) {
+                // SAFETY: v holds whole vectors of 8.
+                let a = _mm256_and_ps(unsafe { _mm256_loadu_ps(v.as_ptr().add(i)) }, abs_mask);
+                acc = _mm256_max_ps(a, acc);
             }
-        }
+            let mut lanes = [0f32; 16];
+            // SAFETY: the first 8 of 16 f32.
+            unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+            lanes
+        };
+        let quantize = |src: &[f32], s: f32| -> [u32; 4] {
+            // SAFETY: src holds 8 f32 (one vector).
+            let v = unsafe { _mm256_loadu_ps(src.as_ptr()) };
+            let rq = _mm256_sub_ps(
+                _mm256_add_ps(_mm256_div_ps(v, _mm256_set1_ps(s)), magic),
+                magic,
+            );
+            // Integral and in [-127, 127] after the clamp: exact conversions, and the
+            // saturating packs to i16 and i8 change nothing.
+            let qi = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(rq, lo), hi));
+            let w16 = _mm_packs_epi32(
+                _mm256_castsi256_si128(qi),
+                _mm256_extracti128_si256::<1>(qi),
+            );
+            let bytes = _mm_xor_si128(_mm_packs_epi16(w16, w16), flip);
+            let two = _mm_cvtsi128_si64(bytes) as u64;
+            [two as u32, (two >> 32) as u32, 0, 0]
+        };
+        quantize_pack_with::<2>(isa, x, m, k, per_token, scales, out, abs_lanes, quantize);
     }
 
     /// 12 x 32 tile: per k-quad two 16-column weight vectors, 12 broadcast activation quads,
