@@ -202,6 +202,8 @@ def train(args) -> dict:
         photos = (args.photo_share, PhotoPlanes(args.photos, ds.rel, ds.abs, teacher=args.photo_teacher))
     elif args.photo_share or args.photo_teacher:
         raise SystemExit("error: --photo-share and --photo-teacher need --photos")
+    if args.photo_teacher and args.w_regress <= 0 and args.w_distill <= 0:
+        raise SystemExit("error: --photo-teacher given but --w-regress and --w-distill are 0: nothing would use it")
     teacher = None
     if args.teacher:
         from .teacher import TeacherMaps
