@@ -141,7 +141,15 @@ class PhotoPlanes:
                                             0.0])
             R2 = rotation(*np.deg2rad(rng.uniform(-15, 15, 2)), np.deg2rad(rng.uniform(-25, 25))) @ R1
             C2 = look2 - d * rng.uniform(0.8, 1.2) * (R2.T @ np.array([0.0, 0.0, 1.0]))
-        rendered = [self._render(img, world_h, K, R, C, vw, vh, f, d) for R, C in ((R1, C1), (R2, C2))]
+        # texture density: photo pixels per world unit at full resolution, against the view's
+        # pixels per world unit at distance d; the photo pre-filtered once to ~1.25x the views'
+        tex_scale = min(1.0, 1.25 * (f / d) / (Wp / WORLD_WIDTH))
+        if tex_scale < 1.0:
+            sw, sh = max(2, int(round(Wp * tex_scale))), max(2, int(round(Hp * tex_scale)))
+            tex = np.asarray(Image.fromarray(img).resize((sw, sh), Image.Resampling.LANCZOS))
+        else:
+            tex = img
+        rendered = [self._render(tex, world_h, K, R, C, vw, vh) for R, C in ((R1, C1), (R2, C2))]
         views = [v for v, _ in rendered]
         if augment:
             for v in views:
@@ -156,23 +164,15 @@ class PhotoPlanes:
                 tg[key] = _sample_map(tmap, u, v, ok)
         return tg
 
-    def _render(self, img, world_h, K, R, C, vw, vh, f, d) -> tuple:
-        """-> (View, (u, v, ok)): the view and each pixel's photo coordinates in [0, 1]."""
-        Hp, Wp = img.shape[:2]
+    def _render(self, tex, world_h, K, R, C, vw, vh) -> tuple:
+        """`tex`: the photo, pre-filtered. -> (View, (u, v, ok)): the view and each pixel's
+        photo coordinates in [0, 1]."""
         fx, fy, cx, cy = K
         u, v = np.meshgrid(np.arange(vw) + 0.5, np.arange(vh) + 0.5)
         rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1) @ R  # world directions (R^T r)
         with np.errstate(divide="ignore", invalid="ignore"):
             t = -C[2] / rays[..., 2]  # camera z of the hit (the camera ray has z = 1)
         X = C + t[..., None] * rays
-        # texture density: photo pixels per world unit at full resolution, against the view's
-        # pixels per world unit at distance d; pre-filter the photo down to ~1.25x the view's
-        tex_scale = min(1.0, 1.25 * (f / d) / (Wp / WORLD_WIDTH))
-        if tex_scale < 1.0:
-            sw, sh = max(2, int(round(Wp * tex_scale))), max(2, int(round(Hp * tex_scale)))
-            tex = np.asarray(Image.fromarray(img).resize((sw, sh), Image.Resampling.LANCZOS))
-        else:
-            tex = img
         th, tw = tex.shape[:2]
         # the photo's own coordinates in [0, 1] (of its width and height)
         pu = (X[..., 0] + WORLD_WIDTH / 2) / WORLD_WIDTH
