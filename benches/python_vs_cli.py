@@ -50,7 +50,7 @@ def main():
         out = tmp / f"cli{r}.npz"
         p = subprocess.run(
             [a.cli, "track", "--threads", str(a.threads), "--frames", str(tmp / "frames"),
-             "--queries", str(CLIP / "queries.csv"), "--out", str(out)],
+             "--queries", str(CLIP / "queries.csv"), "--decode", "argmax", "--out", str(out)],
             capture_output=True, text=True, check=True)
         m = re.search(r"in ([0-9.]+) s .*model load ([0-9.]+) s", p.stderr)
         cli_s.append(float(m.group(1)))

@@ -259,6 +259,14 @@ fn fixed_lag_viterbi_is_final_after_the_lag_and_offline_with_a_long_lag() {
     let lag = 4;
     let (seen, t) = lagged(&net, &frames, lag, None);
     let end = t.tracks().unwrap();
+    // Every frame's points are kept, but only the candidates the lag can still read: the
+    // newest lag + 1 frames' (memory bounded by the lag, not by the stream's length).
+    assert_eq!(t.first_kept_candidates(), frames.len() - (lag + 1));
+    let e = match t.tracks_decoded_lag(&ViterbiParams::default(), lag) {
+        Ok(_) => panic!("the dropped candidates cannot be decoded again"),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("dropped"), "{e}");
     let (mut differs_from_argmax, mut differs_from_offline) = (0, 0);
     for (newest, row) in seen.iter().enumerate() {
         let f = newest - newest.min(lag);

@@ -38,8 +38,9 @@ def score(snap: Path, val: Path, work: Path, binary: Path, threads: int, python:
     if js.exists():
         js.unlink()
     t0 = time.time()
+    # The argmax, pinned: curves stay comparable with every earlier one (eval's default is Viterbi).
     subprocess.run([str(binary), "eval", "--dataset", str(val), "--model", str(bundle), "--threads", str(threads),
-                    "--json", str(js)], check=True, stdout=subprocess.DEVNULL)
+                    "--decode", "argmax", "--json", str(js)], check=True, stdout=subprocess.DEVNULL)
     r = json.loads(js.read_text())
     shutil.rmtree(bundle, ignore_errors=True)
     out = {"eval_seconds": round(time.time() - t0, 1)}

@@ -60,7 +60,7 @@ def test_shards_merge_to_the_whole(tmp_path):
     # A shard written by the CLI (`eval --shard`, as the Slurm script runs it) merges with one
     # written from Python.
     cli_shard = tmp_path / "cli-shard-1.npz"
-    run_cli("eval", "--dataset", DAVIS, "--shard", "1/2", "--threads", "1",
+    run_cli("eval", "--dataset", DAVIS, "--shard", "1/2", "--threads", "1", "--decode", "argmax",
             "--write-predictions", cli_shard)
     assert pointst3r.score(DAVIS, [files[0], cli_shard])["mean"] == whole["mean"]
     with pytest.raises(ValueError, match="missing: `car`"):
@@ -109,7 +109,9 @@ def test_three_d_scores_equal_the_cli(tmp_path):
     """`eval --3d` from Python: the 3D means equal the command line's, for the model's own 3D
     positions and for lifted predictions read back with `score(three_d=True)`."""
     js = tmp_path / "cli.json"
-    run_cli("eval", "--dataset", TAPVID3D, "--3d", "--threads", "2", "--json", js)
+    # Python's evaluate decodes with the library's default (the argmax); the CLI's is Viterbi.
+    run_cli("eval", "--dataset", TAPVID3D, "--3d", "--threads", "2", "--decode", "argmax",
+            "--json", js)
     cli = json.loads(js.read_text())
     report = pointst3r.evaluate(TAPVID3D, threads=2, three_d=True)
     assert report["queries"] == "dataset"

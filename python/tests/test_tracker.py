@@ -30,8 +30,9 @@ def test_tracks_equal_the_cli(tmp_path, tracker, clip_frames, clip_queries):
     for n in names:
         shutil.copy(CLIP / n, frames / n)
     out = tmp_path / "cli.npz"
+    # The Tracker's default is the library's (the paper's argmax); the CLI's is Viterbi.
     run_cli("track", "--threads", "2", "--frames", frames, "--queries", CLIP / "queries.csv",
-            "--out", out)
+            "--decode", "argmax", "--out", out)
     cli = np.load(out)
     tracks, visible, scores = tracker.track(video, clip_queries)
     assert tracks.dtype == np.float32 and tracks.shape == (12, 6, 2)

@@ -70,7 +70,7 @@ np.savez({str(out)!r}, tracks=tracks, visible=visible, scores=scores)
     assert model.startswith(site) and model.endswith("share/pointst3r/models/pointst3r-small"), model
     cli_out = tmp_path / "cli.npz"
     run_cli("track", "--threads", "2", "--frames", frames, "--queries", CLIP / "queries.csv",
-            "--out", cli_out)
+            "--decode", "argmax", "--out", cli_out)
     a, b = np.load(out), np.load(cli_out)
     for k in ("tracks", "visible", "scores"):
         np.testing.assert_array_equal(a[k], b[k])

@@ -180,10 +180,27 @@ fn eval_model_tracker(a: &EvalArgs, mp: &indicatif::MultiProgress) -> Result<Mod
     let bundle = open_model(a.model.as_deref(), a.precision.as_deref())?;
     let dir = bundle.dir().to_path_buf();
     warn_if_slow(&bundle);
+    // The paper's protocol decodes with its argmax (with --3d too).
+    let (decode, lag) = if a.protocol == Protocol::Pointst3r {
+        if a.decode.decode == Some(super::DecodeKind::Viterbi) || a.decode.lag.is_some() {
+            bail!("--protocol pointst3r decodes with the paper's argmax: drop --decode / --lag");
+        }
+        (pointst3r::Decode::Argmax, None)
+    } else {
+        (a.decode.decode()?, a.decode.lag()?)
+    };
+    eprintln!(
+        "decoding: {}",
+        match (&decode, lag) {
+            (pointst3r::Decode::Argmax, _) => "argmax (each frame on its own)".to_string(),
+            (pointst3r::Decode::Viterbi(p), None) => format!("viterbi, offline (k {})", p.k),
+            (pointst3r::Decode::Viterbi(p), Some(l)) => format!("viterbi, lag {l} (k {})", p.k),
+        }
+    );
     let mut opts = TrackerOptions {
         refine: a.refine,
-        decode: a.decode.decode()?,
-        lag: a.decode.lag()?,
+        decode,
+        lag,
         // The model's own 3D positions, unless they are lifted from its 2D tracks.
         three_d: a.three_d && a.lift.is_none(),
         ..TrackerOptions::default()
@@ -270,9 +287,6 @@ fn eval_pointst3r(
     }
     if a.refine {
         bail!("--protocol pointst3r takes the argmax pixel, as the paper: drop --refine");
-    }
-    if a.decode.decode != super::DecodeKind::Argmax {
-        bail!("--protocol pointst3r decodes with the paper's argmax: drop --decode");
     }
     let mut tracker = eval_model_tracker(a, mp)?;
     let pb = mp.add(bar(ds.len() as u64, "eval"));

@@ -67,12 +67,19 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
     );
     let v = pointst3r::ViterbiParams::default();
     println!(
-        "decoders: argmax (default: each frame's cosine argmax on its own, the paper's); viterbi \
-         (--decode viterbi: a path through each query's {} best local maxima per frame, motion \
-         sigma {} px / cap {} px at 256 wide, temperature {}, steps across frames called \
-         occluded charged {} of the motion cost; offline, or streaming with --lag L: each frame \
-         final L frames after it arrives)",
-        v.k, v.sigma, v.cap, v.temperature, v.occluded_motion
+        "decoders: viterbi (the default of track and eval: a path through each query's {} best \
+         local maxima per frame, motion sigma {} px / cap {} px at 256 wide, temperature {}, \
+         steps across frames called occluded charged {} of the motion cost; offline, or \
+         streaming with --lag L: each frame final L frames after it arrives; track takes lag {} \
+         when the offline candidates would pass {} GiB); argmax (--decode argmax: each frame's \
+         cosine argmax on its own, the paper's; --protocol pointst3r always)",
+        v.k,
+        v.sigma,
+        v.cap,
+        v.temperature,
+        v.occluded_motion,
+        super::AUTO_LAG,
+        super::OFFLINE_CANDIDATE_BUDGET >> 30
     );
     let bundle = open_model(a.model.as_deref(), a.precision.as_deref())?;
     let dir = bundle.dir().to_path_buf();

@@ -21,11 +21,12 @@ pub mod track;
 /// How matches become tracks (`track`, `eval`).
 #[derive(Args)]
 pub struct DecodeArgs {
-    /// `argmax`: each target frame's cosine argmax on its own (the paper's tracker).
-    /// `viterbi`: a path through each query's best local maxima along the video, outward from
-    /// its query frame, with a motion cost (offline unless --lag; README "Decoding").
-    #[arg(long, value_enum, default_value = "argmax")]
-    pub decode: DecodeKind,
+    /// `viterbi` (the default): a path through each query's best local maxima along the video,
+    /// outward from its query frame, with a motion cost (offline unless --lag; README
+    /// "Decoding"; better on the val preset: 35.1 against 32.1 delta_avg). `argmax`: each target
+    /// frame's cosine argmax on its own (the paper's tracker; `--protocol pointst3r` always).
+    #[arg(long, value_enum)]
+    pub decode: Option<DecodeKind>,
     /// Viterbi: candidates (local maxima of the cosine map) per query and frame.
     #[arg(long, default_value_t = ViterbiParams::default().k)]
     pub viterbi_k: usize,
@@ -44,8 +45,9 @@ pub struct DecodeArgs {
     #[arg(long, default_value_t = ViterbiParams::default().occluded_motion)]
     pub viterbi_occluded_motion: f32,
     /// Viterbi, streaming: fixed-lag smoothing, each frame's points final L frames after it
-    /// arrives (0: at once), as a live stream would get them; without it, the offline path
-    /// over the whole video.
+    /// arrives (0: at once), as a live stream would get them, with candidates kept for the
+    /// last L + 1 frames only; without it, the offline path over the whole video (`track` takes
+    /// lag 8 when the video's candidates would pass 1 GiB, or its length is unknown).
     #[arg(long, value_name = "L")]
     pub lag: Option<usize>,
 }
@@ -56,17 +58,67 @@ pub enum DecodeKind {
     Viterbi,
 }
 
+/// The lag `track` streams with when the offline path's candidates would not fit
+/// [`OFFLINE_CANDIDATE_BUDGET`] (on val, lag 8 scores as the offline path: README "Decoding").
+pub const AUTO_LAG: usize = 8;
+
+/// Bytes of Viterbi candidates `track` keeps for the offline path before it takes
+/// [`AUTO_LAG`] instead (256 queries x ~3,600 frames at k 48).
+pub const OFFLINE_CANDIDATE_BUDGET: u64 = 1 << 30;
+
 impl DecodeArgs {
-    /// `--lag`, refused without `--decode viterbi`.
+    /// The decoder asked for: Viterbi unless `--decode argmax`.
+    pub fn kind(&self) -> DecodeKind {
+        self.decode.unwrap_or(DecodeKind::Viterbi)
+    }
+
+    /// `--lag`, refused with `--decode argmax`.
     pub fn lag(&self) -> Result<Option<usize>> {
-        if self.lag.is_some() && self.decode != DecodeKind::Viterbi {
-            bail!("--lag is the streaming Viterbi decoder's: add --decode viterbi");
+        if self.lag.is_some() && self.kind() != DecodeKind::Viterbi {
+            bail!("--lag is the streaming Viterbi decoder's: drop --decode argmax");
         }
         Ok(self.lag)
     }
 
+    /// `--lag`, or for the offline Viterbi path over a video whose candidates would pass
+    /// [`OFFLINE_CANDIDATE_BUDGET`] (or whose length is unknown, `frames` None),
+    /// [`AUTO_LAG`]; with the reason when it chose the lag itself.
+    pub fn lag_for(
+        &self,
+        decode: &Decode,
+        queries: usize,
+        frames: Option<usize>,
+    ) -> Result<(Option<usize>, Option<String>)> {
+        let lag = self.lag()?;
+        if lag.is_some() || !matches!(decode, Decode::Viterbi(_)) {
+            return Ok((lag, None));
+        }
+        let why = match frames {
+            None => "the video's length is unknown".to_string(),
+            Some(t) => {
+                let bytes = decode.offline_candidate_bytes(queries, t);
+                if bytes <= OFFLINE_CANDIDATE_BUDGET {
+                    return Ok((None, None));
+                }
+                format!(
+                    "the offline path would keep {:.1} GiB of candidates ({queries} queries x {t} \
+                     frames)",
+                    bytes as f64 / f64::from(1u32 << 30)
+                )
+            }
+        };
+        Ok((
+            Some(AUTO_LAG),
+            Some(format!(
+                "decoding with --lag {AUTO_LAG} (candidates of the last {} frames only): {why}; \
+                 give --lag L to choose",
+                AUTO_LAG + 1
+            )),
+        ))
+    }
+
     pub fn decode(&self) -> Result<Decode> {
-        Ok(match self.decode {
+        Ok(match self.kind() {
             DecodeKind::Argmax => Decode::Argmax,
             DecodeKind::Viterbi => {
                 let p = ViterbiParams {
@@ -181,4 +233,54 @@ pub(crate) fn warn_if_slow(bundle: &Bundle) {
 
 pub(crate) fn cpu_name() -> String {
     pointst3r::runtime::cpu::cpu_name()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(decode: Option<DecodeKind>, lag: Option<usize>) -> DecodeArgs {
+        let p = ViterbiParams::default();
+        DecodeArgs {
+            decode,
+            viterbi_k: p.k,
+            viterbi_sigma: p.sigma,
+            viterbi_cap: p.cap,
+            viterbi_temperature: p.temperature,
+            viterbi_occluded_motion: p.occluded_motion,
+            lag,
+        }
+    }
+
+    #[test]
+    fn track_takes_a_lag_only_when_the_offline_candidates_would_not_fit() {
+        let a = args(None, None);
+        let d = a.decode().unwrap();
+        assert!(matches!(d, Decode::Viterbi(_)), "Viterbi by default");
+        // 256 queries x 48 candidates x 24 bytes = 294,912 bytes a frame: 3,640 frames fit in
+        // 1 GiB (1,073,479,680 bytes), 3,641 do not (1,073,774,592).
+        assert_eq!(d.offline_candidate_bytes(256, 3640), 1_073_479_680);
+        assert_eq!(a.lag_for(&d, 256, Some(3640)).unwrap(), (None, None));
+        let (lag, why) = a.lag_for(&d, 256, Some(3641)).unwrap();
+        assert_eq!(lag, Some(AUTO_LAG));
+        let why = why.unwrap();
+        assert!(
+            why.contains("1.0 GiB") && why.contains("3641 frames"),
+            "{why}"
+        );
+        // Unknown length: the lag.
+        let (lag, why) = a.lag_for(&d, 1, None).unwrap();
+        assert_eq!(lag, Some(AUTO_LAG));
+        assert!(why.unwrap().contains("unknown"));
+        // The user's lag wins, silently; the argmax keeps no candidates.
+        let a = args(None, Some(3));
+        assert_eq!(a.lag_for(&d, 256, Some(100_000)).unwrap(), (Some(3), None));
+        let a = args(Some(DecodeKind::Argmax), None);
+        let d = a.decode().unwrap();
+        assert_eq!(d.offline_candidate_bytes(256, 100_000), 0);
+        assert_eq!(a.lag_for(&d, 256, None).unwrap(), (None, None));
+        // A lag with the argmax is refused.
+        let e = args(Some(DecodeKind::Argmax), Some(2)).lag().unwrap_err();
+        assert!(e.to_string().contains("--decode argmax"), "{e}");
+    }
 }

@@ -121,11 +121,16 @@ pub fn cmd_track(a: TrackArgs) -> Result<()> {
             check_output(v, a.force, &inputs)?;
         }
     }
+    let decode = a.decode.decode()?;
+    let (lag, note) = a.decode.lag_for(&decode, queries.len(), src.len_hint())?;
+    if let Some(n) = note {
+        eprintln!("note: {n}");
+    }
     let mut opts = TrackerOptions {
         three_d: a.three_d,
         refine: a.refine,
-        decode: a.decode.decode()?,
-        lag: a.decode.lag()?,
+        decode,
+        lag,
         frames_hint: src.len_hint().unwrap_or(0),
         ..TrackerOptions::default()
     };

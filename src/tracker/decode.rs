@@ -42,6 +42,19 @@ impl Decode {
             Decode::Viterbi(p) => p.k,
         }
     }
+
+    /// Bytes of Viterbi candidates an offline tracker keeps for `queries` queries through
+    /// `frames` frames (every frame's, until the path is decoded at the end; 0 for the argmax,
+    /// and bounded by the lag, not `frames`, with [`TrackerOptions::lag`](super::TrackerOptions::lag)).
+    pub fn offline_candidate_bytes(&self, queries: usize, frames: usize) -> u64 {
+        match self {
+            Decode::Argmax => 0,
+            Decode::Viterbi(p) => (queries as u64)
+                .saturating_mul(frames as u64)
+                .saturating_mul(p.k as u64)
+                .saturating_mul(std::mem::size_of::<Candidate>() as u64),
+        }
+    }
 }
 
 /// The Viterbi decoder's parameters (module docs).

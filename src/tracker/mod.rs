@@ -84,9 +84,14 @@ pub struct PointTracker {
     base: usize,
     /// Where a dropped query frame's own point (its 3D estimate) is written.
     scratch: Vec<TrackPoint>,
-    /// `[frames - base, n, k]`: each query's candidates per frame for the Viterbi decoder
+    /// `[frames - cbase, n, k]`: each query's candidates per frame for the Viterbi decoder
     /// (empty for the argmax).
     cands: Vec<Candidate>,
+    /// First frame whose candidates are kept: `base` offline; with a lag, once every query
+    /// frame has arrived, only the frames the lag (and the lookback) can still read
+    /// ([`PointTracker::prune_candidates`]), so candidate memory stays bounded by `L` and `k`
+    /// even when every frame's points are kept.
+    cbase: usize,
     sessions: Vec<Session>,
     pm: PairMatcher,
     /// Fixed-lag state of the forward chains ([`TrackerOptions::lag`]).
@@ -253,10 +258,18 @@ impl PointTracker {
             base: 0,
             scratch: vec![TrackPoint::PENDING; n],
             cands: if viterbi {
-                Vec::with_capacity(opts.frames_hint * n * kk)
+                // With a lag only the newest few frames' candidates stay (plus a push's worth).
+                let frames = match opts.lag {
+                    Some(l) => opts
+                        .frames_hint
+                        .min(l + 2 + opts.lookback.unwrap_or(0) + opts.threads.max(1)),
+                    None => opts.frames_hint,
+                };
+                Vec::with_capacity(frames * n * kk)
             } else {
                 Vec::new()
             },
+            cbase: 0,
             sessions,
             lag: match (opts.lag, viterbi) {
                 (Some(l), true) => Some(LagChains::new(n, kk, l)),
@@ -386,7 +399,7 @@ impl PointTracker {
             .resize((last - self.base) * self.n, TrackPoint::PENDING);
         if self.pm.viterbi {
             self.cands
-                .resize((last - self.base) * self.n * self.pm.k, Candidate::NONE);
+                .resize((last - self.cbase) * self.n * self.pm.k, Candidate::NONE);
         }
         // The work: old query frames into the new frames; new query frames into every frame.
         let mut work = Vec::new();
@@ -423,14 +436,42 @@ impl PointTracker {
                 if last - self.base >= 2 * k {
                     let drop = last - k - self.base;
                     self.points.drain(..drop * self.n);
-                    if self.pm.viterbi {
-                        self.cands.drain(..drop * self.n * self.pm.k);
-                    }
                     self.base += drop;
                 }
             }
+            self.prune_candidates();
         }
         Ok(())
+    }
+
+    /// Drops the candidates no decoding step will read again (once every query frame has
+    /// arrived): frames before `base` (their points are gone), and with a lag `L` every frame
+    /// before the newest `max(L, lookback + 1) + 1`: the forward chains read only the frames
+    /// from `L` behind the newest on, a stream's end backtracks through the last `L`, and a
+    /// query added at the newest frame writes the lookback's frames. The offline decoder
+    /// keeps every frame's.
+    fn prune_candidates(&mut self) {
+        if !self.pm.viterbi {
+            return;
+        }
+        let keep_from = match self.lag {
+            Some(ref lag) => {
+                let keep = lag.lag().max(self.opts.lookback.map_or(0, |l| l + 1)) + 1;
+                self.frames.saturating_sub(keep).max(self.base)
+            }
+            None => self.base,
+        };
+        if keep_from > self.cbase {
+            self.cands
+                .drain(..(keep_from - self.cbase) * self.n * self.pm.k);
+            self.cbase = keep_from;
+        }
+    }
+
+    /// First frame whose Viterbi candidates are kept (0 offline; with a lag the newest few
+    /// frames' only, once every query frame has arrived).
+    pub fn first_kept_candidates(&self) -> usize {
+        self.cbase
     }
 
     /// Once every query frame has arrived, drops the tokens no pair will read again: all but
@@ -484,6 +525,7 @@ impl PointTracker {
                         points: &mut self.points,
                         cands: &mut self.cands,
                         base: self.base,
+                        cbase: self.cbase,
                         scratch: &mut self.scratch,
                     },
                     self.n,
@@ -516,6 +558,7 @@ impl PointTracker {
             points,
             cands,
             base,
+            cbase,
             scratch,
         } = rows;
         if t < base {
@@ -523,6 +566,13 @@ impl PointTracker {
                 "frame {t}'s points were dropped (history); frames {base}.. are kept"
             )));
         }
+        if pm.viterbi && t < cbase {
+            return Err(Error::Invalid(format!(
+                "frame {t}'s Viterbi candidates were dropped (a lag keeps the newest frames'); \
+                 frames {cbase}.. are kept"
+            )));
+        }
+        let tc = t - cbase;
         let t = t - base;
         // Split the track buffer into the target frame's row and the query frame's row (a
         // scratch row when the query frame's points were dropped).
@@ -539,7 +589,7 @@ impl PointTracker {
         };
         let kk = pm.k;
         let cands: &mut [Candidate] = if pm.viterbi {
-            &mut cands[t * n * kk..(t + 1) * n * kk]
+            &mut cands[tc * n * kk..(tc + 1) * n * kk]
         } else {
             &mut []
         };
@@ -575,6 +625,7 @@ impl PointTracker {
                 points: &mut self.points,
                 cands: &mut self.cands,
                 base: self.base,
+                cbase: self.cbase,
                 scratch: &mut self.scratch,
             },
             self.n,
@@ -617,8 +668,15 @@ impl PointTracker {
         Ok(())
     }
 
-    /// The tracker keeps at least `p.k` candidates per query and frame.
+    /// The tracker keeps at least `p.k` candidates per query and frame, of every frame.
     fn check_candidates(&self, p: &ViterbiParams) -> Result<()> {
+        if self.cbase > 0 {
+            return Err(Error::Invalid(format!(
+                "the Viterbi candidates of frames 0..{} were dropped (a lag keeps only the \
+                 newest frames'): decode again from a tracker without a lag",
+                self.cbase
+            )));
+        }
         if !self.pm.viterbi || p.k > self.pm.k {
             return Err(Error::Invalid(format!(
                 "Viterbi decoding with {} candidates needs a tracker set up to keep at least \
@@ -641,6 +699,7 @@ impl PointTracker {
             n: self.n,
             stride: self.pm.k,
             base: 0,
+            cbase: self.cbase,
         };
         lag_tail(lag, &self.groups, &self.cands, &mut points, layout);
         Ok(Tracks::from_points(self.n, self.frames, points))
@@ -662,6 +721,7 @@ impl PointTracker {
                 n: self.n,
                 stride: self.pm.k,
                 base: self.base,
+                cbase: self.cbase,
             },
             (first, last),
             &p,
@@ -682,6 +742,7 @@ impl PointTracker {
             n: self.n,
             stride: self.pm.k,
             base: 0,
+            cbase: self.cbase,
         };
         // Provisional points: each frame's best candidate (the argmax), as a stream has them
         // before smoothing (whatever this tracker's own decoding wrote).
@@ -758,6 +819,7 @@ impl PointTracker {
             n: self.n,
             stride: self.pm.k,
             base: self.base,
+            cbase: self.cbase,
         };
         let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
         let forward: Vec<usize> = ((q + 1).max(self.base)..end).collect();
@@ -787,12 +849,14 @@ impl PointTracker {
 }
 
 /// Where a query's points and candidates lie in the track buffers: `n` queries, `stride`
-/// candidates kept per query and frame, frames from `base` on.
+/// candidates kept per query and frame, points of frames from `base` on, candidates of frames
+/// from `cbase` on.
 #[derive(Clone, Copy)]
 struct Layout {
     n: usize,
     stride: usize,
     base: usize,
+    cbase: usize,
 }
 
 impl Layout {
@@ -801,7 +865,7 @@ impl Layout {
     }
 
     fn cands(&self, t: usize, i: usize) -> usize {
-        self.point(t, i) * self.stride
+        ((t - self.cbase) * self.n + i) * self.stride
     }
 }
 
@@ -934,7 +998,7 @@ fn lag_tail_query(
     for (m, &j) in picks[..count].iter().enumerate() {
         let t = q + 1 + len - count + m;
         // (A history shortened below the lag by set_history may have dropped it.)
-        if t >= at.base {
+        if t >= at.base && t >= at.cbase {
             set_pick(&mut points[at.point(t, i)], &cands[at.cands(t, i) + j]);
         }
     }

@@ -266,9 +266,10 @@ impl PairMatcher {
 /// The track buffer as [`PointTracker::match_into`] writes it.
 pub(super) struct Rows<'a> {
     pub(super) points: &'a mut [TrackPoint],
-    /// `[frames - base, n, k]` Viterbi candidates (empty for the argmax).
+    /// `[frames - cbase, n, k]` Viterbi candidates (empty for the argmax).
     pub(super) cands: &'a mut [Candidate],
     pub(super) base: usize,
+    pub(super) cbase: usize,
     pub(super) scratch: &'a mut [TrackPoint],
 }
 

@@ -60,7 +60,7 @@ impl PointTracker {
         // The frames tracked back through: the lookback, within the kept points.
         let lo = match (self.frames, self.opts.lookback) {
             (0, _) | (_, None) => q,
-            (_, Some(l)) => q.saturating_sub(l).max(self.base),
+            (_, Some(l)) => q.saturating_sub(l).max(self.base).max(self.cbase),
         };
         // Slots: the lowest free ones, then new ones at the end.
         let take = points.len().min(self.free.len());
@@ -70,12 +70,13 @@ impl PointTracker {
         self.grow_slots(grow);
         let (n, kk) = (self.n, self.pm.k);
         let rows = self.frames - self.base;
+        let crows = self.frames - self.cbase;
         for (&s, &(x, y)) in slots.iter().zip(&group.orig) {
             for r in 0..rows {
                 self.points[r * n + s] = TrackPoint::PENDING;
             }
             if self.pm.viterbi {
-                for r in 0..rows {
+                for r in 0..crows {
                     self.cands[(r * n + s) * kk..(r * n + s + 1) * kk].fill(Candidate::NONE);
                 }
             }
@@ -119,6 +120,7 @@ impl PointTracker {
                     n,
                     stride: kk,
                     base: self.base,
+                    cbase: self.cbase,
                 };
                 let scale = REFERENCE_WIDTH / self.frame_size.0 as f32;
                 for (&i, &start) in group.rows.iter().zip(&group.orig) {
@@ -220,6 +222,7 @@ impl PointTracker {
             n: self.n,
             stride: self.pm.k,
             base: self.base,
+            cbase: self.cbase,
         };
         let mut points = std::mem::take(&mut self.points);
         match &self.lag {
@@ -268,8 +271,10 @@ impl PointTracker {
         }
         self.points = points;
         if self.pm.viterbi {
-            let mut cands = Vec::with_capacity(rows.max(self.opts.frames_hint) * m * kk);
-            for r in 0..rows {
+            let crows = self.frames - self.cbase;
+            let mut cands =
+                Vec::with_capacity(crows.max(self.cands.capacity() / (n * kk).max(1)) * m * kk);
+            for r in 0..crows {
                 cands.extend_from_slice(&self.cands[r * n * kk..(r + 1) * n * kk]);
                 cands.extend(std::iter::repeat_n(Candidate::NONE, extra * kk));
             }
