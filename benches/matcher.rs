@@ -7,7 +7,8 @@
 //! clip), as the tracker runs it: the argmax path's top-1 (`Matcher::top_k`), the whole maps
 //! alone (`Matcher::score_maps`, 32 blocks of 8 queries into one reused buffer), and the maps
 //! with the non-maximum-suppressed peak search of each (`tracker::decode::peaks`, the
-//! definition, and `PeakSearch::find`, the tracker's, which gives the same peaks; k = 24).
+//! definition, and `PeakSearch::find_with_columns`, the tracker's, from the column maxima the
+//! maps kernel writes beside the maps, which gives the same peaks; k = 24).
 //!
 //! `cargo bench --bench matcher`; the "GiB/s" criterion prints for a matcher run counts the
 //! map bytes it streams (once per block of 8 queries): compare with `stream/read`.
@@ -124,17 +125,24 @@ fn bench_decode(cr: &mut Criterion) {
     // their peaks; beside the argmax path's top-1 on the same queries, so the difference is
     // what the Viterbi decoder adds to a pair's matching.
     let mut maps = vec![0f32; BLOCK * hw];
+    // Beside each block's maps, their column maxima per band (the peak search's first pass).
+    let per_query = h.div_ceil(pointst3r::matcher::MAP_BAND) * w;
+    let mut cols = vec![0f32; BLOCK * per_query];
     let mut out = Vec::with_capacity(k);
     let mut search = PeakSearch::new(w, h);
     let mut fast = Vec::with_capacity(k);
     // The search gives the definition's peaks (checked on every map here).
     for b0 in (0..n).step_by(BLOCK) {
-        m.score_maps(&map2, b0, BLOCK, &mut maps).unwrap();
+        m.score_maps(&map2, b0, BLOCK, &mut maps, &mut cols)
+            .unwrap();
         for q in 0..BLOCK {
             let s = &maps[q * hw..(q + 1) * hw];
             peaks(s, w, h, k, &mut out);
             search.find(s, w, h, k, &mut fast);
             assert_eq!(out, fast, "query {}", b0 + q);
+            let c = &cols[q * per_query..(q + 1) * per_query];
+            search.find_with_columns(s, c, w, h, k, &mut fast);
+            assert_eq!(out, fast, "query {} (given columns)", b0 + q);
         }
     }
     let mut g = cr.benchmark_group("decode");
@@ -145,7 +153,8 @@ fn bench_decode(cr: &mut Criterion) {
     g.bench_function("score_maps/256q", |b| {
         b.iter(|| {
             for b0 in (0..n).step_by(BLOCK) {
-                m.score_maps(&map2, b0, BLOCK, &mut maps).unwrap();
+                m.score_maps(&map2, b0, BLOCK, &mut maps, &mut cols)
+                    .unwrap();
             }
         })
     });
@@ -154,11 +163,13 @@ fn bench_decode(cr: &mut Criterion) {
             b.iter(|| {
                 let mut total = 0;
                 for b0 in (0..n).step_by(BLOCK) {
-                    m.score_maps(&map2, b0, BLOCK, &mut maps).unwrap();
+                    m.score_maps(&map2, b0, BLOCK, &mut maps, &mut cols)
+                        .unwrap();
                     for q in 0..BLOCK {
                         let s = &maps[q * hw..(q + 1) * hw];
                         if fast_search {
-                            search.find(s, w, h, k, &mut fast);
+                            let c = &cols[q * per_query..(q + 1) * per_query];
+                            search.find_with_columns(s, c, w, h, k, &mut fast);
                             total += fast.len();
                         } else {
                             peaks(s, w, h, k, &mut out);

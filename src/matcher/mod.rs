@@ -19,7 +19,7 @@
 mod kernels;
 mod maps;
 
-pub use maps::column_maxima;
+pub use maps::{column_maxima, MAP_BAND};
 
 use crate::error::{Error, Result};
 
@@ -341,12 +341,16 @@ impl Matcher {
     /// The whole cosine map of queries `start..start + nb` (at most [`BLOCK`], normalised by
     /// [`Matcher::normalise`]) over every pixel of `map`, into `out` (`[nb, H*W]`): the same
     /// scores as [`Matcher::top_k`], bit for bit, for decoders that need more than the top-k.
+    /// Beside them, each map's column maxima per band of [`MAP_BAND`] rows into `cols`
+    /// (`[nb, ceil(H / MAP_BAND), W]`; what [`column_maxima`] gives for each band of the map),
+    /// the peak search's first pass, taken while the scores are in registers.
     pub fn score_maps(
         &self,
         map: &DescMap,
         start: usize,
         nb: usize,
         out: &mut [f32],
+        cols: &mut [f32],
     ) -> Result<()> {
         if nb == 0 || nb > BLOCK || start + nb > self.max_queries {
             return Err(Error::Invalid(format!(
@@ -369,6 +373,13 @@ impl Matcher {
                 out.len()
             )));
         }
+        let ncols = nb * maps::bands(map) * map.width();
+        if cols.len() != ncols {
+            return Err(Error::Invalid(format!(
+                "column maxima need {ncols} values, the buffer holds {}",
+                cols.len()
+            )));
+        }
         let c = self.channels;
         if !maps::maps(
             self.isa,
@@ -376,6 +387,7 @@ impl Matcher {
             &self.queries[start * c..(start + nb) * c],
             nb,
             out,
+            cols,
         ) {
             return Err(Error::Invalid(
                 "descriptor map holds non-finite values".into(),

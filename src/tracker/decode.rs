@@ -503,8 +503,8 @@ impl Default for PeakSearch {
 }
 
 impl PeakSearch {
-    /// Block side, pixels.
-    pub const BLOCK: usize = 8;
+    /// Block side, pixels (the matcher's band of rows: its column maxima are this pass's).
+    pub const BLOCK: usize = crate::matcher::MAP_BAND;
     /// Blocks to search first (at least; by the histogram).
     pub const FIRST: usize = 16;
     const BINS: usize = 256;
@@ -543,11 +543,59 @@ impl PeakSearch {
             // A map larger than the buffers were made for (not the tracker's case).
             *self = Self::new(w, h);
         }
-        // Pass 1: block maxima (NaN ignored: `v > m` is false for it) and their range.
-        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        // Pass 1: each band's column maxima (NaN ignored: `v > m` is false for it).
         for band in 0..bands {
             let cols = &mut self.cols[band * w..(band + 1) * w];
             column_maxima(self.isa, scores, w, band * B..((band + 1) * B).min(h), cols);
+        }
+        let cols = std::mem::take(&mut self.cols);
+        self.search(scores, &cols[..bands * w], w, h, k, out);
+        self.cols = cols;
+    }
+
+    /// [`PeakSearch::find`] with the first pass's column maxima given: `cols` holds, per band
+    /// of [`PeakSearch::BLOCK`] rows, each column's largest score (as
+    /// [`Matcher::score_maps`](crate::matcher::Matcher::score_maps) writes them beside the
+    /// map). The same peaks as `find`.
+    pub fn find_with_columns(
+        &mut self,
+        scores: &[f32],
+        cols: &[f32],
+        w: usize,
+        h: usize,
+        k: usize,
+        out: &mut Vec<(u32, f32)>,
+    ) {
+        debug_assert_eq!(scores.len(), w * h);
+        assert_eq!(cols.len(), h.div_ceil(Self::BLOCK) * w);
+        out.clear();
+        if k == 0 || w == 0 || h == 0 {
+            return;
+        }
+        let (bands, gx) = (h.div_ceil(Self::BLOCK), w.div_ceil(Self::BLOCK));
+        if self.blocks.len() < bands * gx || self.bins.len() != Self::BINS {
+            // A map larger than the buffers were made for (not the tracker's case).
+            *self = Self::new(w, h);
+        }
+        self.search(scores, cols, w, h, k, out);
+    }
+
+    /// The search from the column maxima on: block maxima, the histogram's cut, pass 2.
+    fn search(
+        &mut self,
+        scores: &[f32],
+        cols: &[f32],
+        w: usize,
+        h: usize,
+        k: usize,
+        out: &mut Vec<(u32, f32)>,
+    ) {
+        const B: usize = PeakSearch::BLOCK;
+        let (bands, gx) = (h.div_ceil(B), w.div_ceil(B));
+        // Block maxima and their range.
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for band in 0..bands {
+            let cols = &cols[band * w..(band + 1) * w];
             for (g, block) in cols.chunks(B).enumerate() {
                 let m = block
                     .iter()
@@ -918,6 +966,16 @@ mod tests {
                     let mut fast = Vec::new();
                     search.find(&v, w, h, k, &mut fast);
                     assert_eq!(fast, want, "PeakSearch {w}x{h} levels {levels} k {k}");
+                    // From given column maxima (as the matcher writes them beside the maps).
+                    let bands = h.div_ceil(PeakSearch::BLOCK);
+                    let mut cols = vec![0.0f32; bands * w];
+                    for (band, c) in cols.chunks_mut(w).enumerate() {
+                        let rows =
+                            band * PeakSearch::BLOCK..((band + 1) * PeakSearch::BLOCK).min(h);
+                        column_maxima(Isa::Scalar, &v, w, rows, c);
+                    }
+                    search.find_with_columns(&v, &cols, w, h, k, &mut fast);
+                    assert_eq!(fast, want, "given columns {w}x{h} levels {levels} k {k}");
                 }
             }
         }

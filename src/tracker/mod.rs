@@ -63,7 +63,7 @@ pub use self::options::{PixelConvention, TrackerOptions};
 use self::pair::{Group, PairMatcher, Rows};
 use crate::error::{Error, Result};
 pub use crate::io::tracks::{Query, TrackPoint, Tracks};
-use crate::matcher::{Matcher, BLOCK};
+use crate::matcher::{Matcher, BLOCK, MAP_BAND};
 use crate::runtime::{Frame, Network, PairOutputs, PointmapOutputs, Session, Tokens};
 
 /// Tracks a fixed set of queries through frames fed one at a time (or several at once).
@@ -228,6 +228,11 @@ impl PointTracker {
             viterbi,
             maps: if viterbi {
                 vec![0.0; BLOCK * wi * hi]
+            } else {
+                Vec::new()
+            },
+            cols: if viterbi {
+                vec![0.0; BLOCK * hi.div_ceil(MAP_BAND) * wi]
             } else {
                 Vec::new()
             },

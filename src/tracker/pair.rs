@@ -4,7 +4,7 @@
 use super::decode::{Candidate, PeakSearch};
 use crate::error::{Error, Result};
 use crate::io::tracks::TrackPoint;
-use crate::matcher::{DescMap, Matcher, BLOCK};
+use crate::matcher::{DescMap, Matcher, BLOCK, MAP_BAND};
 use crate::runtime::{PairOutputs, PointmapOutputs};
 
 /// Queries sharing a query frame.
@@ -37,6 +37,9 @@ pub(super) struct PairMatcher {
     pub(super) k: usize,
     /// `[BLOCK, H*W]` cosine maps (empty unless `viterbi`).
     pub(super) maps: Vec<f32>,
+    /// `[BLOCK, ceil(H / MAP_BAND), W]`: each map's column maxima per band of rows, written
+    /// with the maps (the peak search's first pass; empty unless `viterbi`).
+    pub(super) cols: Vec<f32>,
     /// One map's peaks (capacity `k`).
     pub(super) peaks: Vec<(u32, f32)>,
     /// The peak search's buffers (sized for the maps when `viterbi`).
@@ -166,10 +169,14 @@ impl PairMatcher {
             for b0 in (0..n).step_by(BLOCK) {
                 let nb = BLOCK.min(n - b0);
                 let maps = &mut self.maps[..nb * hw];
-                self.matcher.score_maps(&map2, b0, nb, maps)?;
+                let per_query = h.div_ceil(MAP_BAND) * w;
+                let cols = &mut self.cols[..nb * per_query];
+                self.matcher.score_maps(&map2, b0, nb, maps, cols)?;
                 for kq in 0..nb {
                     let s = &maps[kq * hw..(kq + 1) * hw];
-                    self.search.find(s, w, h, kk, &mut self.peaks);
+                    let cq = &cols[kq * per_query..(kq + 1) * per_query];
+                    self.search
+                        .find_with_columns(s, cq, w, h, kk, &mut self.peaks);
                     let k = b0 + kq;
                     let i = group.rows[k];
                     let cs = &mut cands[i * kk..(i + 1) * kk];
