@@ -294,10 +294,19 @@ def evaluate(
     three_d: bool = False,
     scaling: str = "median",
     lift: Optional[str] = None,
+    decode: str = "viterbi",
+    viterbi_k: Optional[int] = None,
+    viterbi_sigma: Optional[float] = None,
+    viterbi_cap: Optional[float] = None,
+    viterbi_temperature: Optional[float] = None,
+    viterbi_occluded_motion: Optional[float] = None,
+    viterbi_lag: Optional[int] = None,
 ) -> dict:
     """`pointst3r eval --shard K/N` with the model tracker: evaluates videos K, K+N, ... of
     `dataset` and returns the report (as `eval --json` writes it). `write_predictions` saves
-    the shard's predictions for `score`.
+    the shard's predictions for `score`. `decode` and the `viterbi_*` parameters are `eval
+    --decode` and its `--viterbi-*` / `--lag` flags: "viterbi" by default, as `pointst3r eval`
+    (the `Tracker` class keeps the library's default, the paper's "argmax").
 
     With `three_d=True` (`eval --3d`) the report also holds the 3D scores under tapnet's
     TAP-Vid-3D protocol and the paper's (entries `"3d"`: per video and `report["3d"]["mean"]`,
@@ -309,7 +318,8 @@ def evaluate(
             os.fspath(dataset), tuple(shard),
             None if write_predictions is None else os.fspath(write_predictions),
             None if model is None else os.fspath(model), precision, threads, query_mode, format,
-            three_d, scaling, lift,
+            three_d, scaling, lift, decode, viterbi_k, viterbi_sigma, viterbi_cap,
+            viterbi_temperature, viterbi_occluded_motion, viterbi_lag,
         )
     )
 

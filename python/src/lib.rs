@@ -163,6 +163,52 @@ struct Tracker {
     stream: Mutex<Option<Stream>>,
 }
 
+/// `decode` ("argmax" or "viterbi") and the Viterbi parameters (None: the defaults), as the
+/// CLI's `--decode` and `--viterbi-*` flags; `viterbi_*` with "argmax" is refused.
+fn parse_decode(
+    decode: &str,
+    viterbi_k: Option<usize>,
+    viterbi_sigma: Option<f32>,
+    viterbi_cap: Option<f32>,
+    viterbi_temperature: Option<f32>,
+    viterbi_occluded_motion: Option<f32>,
+    viterbi_lag: Option<usize>,
+) -> PyResult<Decode> {
+    Ok(match decode {
+        "argmax" => {
+            if viterbi_k.is_some()
+                || viterbi_sigma.is_some()
+                || viterbi_cap.is_some()
+                || viterbi_temperature.is_some()
+                || viterbi_occluded_motion.is_some()
+                || viterbi_lag.is_some()
+            {
+                return Err(PyValueError::new_err(
+                    "viterbi_* parameters need decode=\"viterbi\"",
+                ));
+            }
+            Decode::Argmax
+        }
+        "viterbi" => {
+            let d = ViterbiParams::default();
+            let p = ViterbiParams {
+                k: viterbi_k.unwrap_or(d.k),
+                sigma: viterbi_sigma.unwrap_or(d.sigma),
+                cap: viterbi_cap.unwrap_or(d.cap),
+                temperature: viterbi_temperature.unwrap_or(d.temperature),
+                occluded_motion: viterbi_occluded_motion.unwrap_or(d.occluded_motion),
+            };
+            p.validate().map_err(PyValueError::new_err)?;
+            Decode::Viterbi(p)
+        }
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "decode `{other}`: give \"argmax\" or \"viterbi\""
+            )))
+        }
+    })
+}
+
 #[pymethods]
 impl Tracker {
     #[new]
@@ -185,39 +231,15 @@ impl Tracker {
         viterbi_occluded_motion: Option<f32>,
         viterbi_lag: Option<usize>,
     ) -> PyResult<Self> {
-        let decode = match decode {
-            "argmax" => {
-                if viterbi_k.is_some()
-                    || viterbi_sigma.is_some()
-                    || viterbi_cap.is_some()
-                    || viterbi_temperature.is_some()
-                    || viterbi_occluded_motion.is_some()
-                    || viterbi_lag.is_some()
-                {
-                    return Err(PyValueError::new_err(
-                        "viterbi_* parameters need decode=\"viterbi\"",
-                    ));
-                }
-                Decode::Argmax
-            }
-            "viterbi" => {
-                let d = ViterbiParams::default();
-                let p = ViterbiParams {
-                    k: viterbi_k.unwrap_or(d.k),
-                    sigma: viterbi_sigma.unwrap_or(d.sigma),
-                    cap: viterbi_cap.unwrap_or(d.cap),
-                    temperature: viterbi_temperature.unwrap_or(d.temperature),
-                    occluded_motion: viterbi_occluded_motion.unwrap_or(d.occluded_motion),
-                };
-                p.validate().map_err(PyValueError::new_err)?;
-                Decode::Viterbi(p)
-            }
-            other => {
-                return Err(PyValueError::new_err(format!(
-                    "decode `{other}`: give \"argmax\" or \"viterbi\""
-                )))
-            }
-        };
+        let decode = parse_decode(
+            decode,
+            viterbi_k,
+            viterbi_sigma,
+            viterbi_cap,
+            viterbi_temperature,
+            viterbi_occluded_motion,
+            viterbi_lag,
+        )?;
         let dir = match model {
             Some(d) => d,
             None => default_dir(precision.as_deref())?,
@@ -558,10 +580,13 @@ fn options_3d(
 }
 
 /// `pointst3r eval` on one shard with the model tracker: the report as a JSON string. With
-/// `three_d`, the 3D scores too (`eval --3d`; the report's `3d` entries).
+/// `three_d`, the 3D scores too (`eval --3d`; the report's `3d` entries). `decode` as `eval
+/// --decode` (Viterbi by default, as `pointst3r eval`).
 #[pyfunction]
 #[pyo3(signature = (dataset, shard=(0, 1), write_predictions=None, model=None, precision=None,
-    threads=None, query_mode="first", format="auto", three_d=false, scaling="median", lift=None))]
+    threads=None, query_mode="first", format="auto", three_d=false, scaling="median", lift=None,
+    decode="viterbi", viterbi_k=None, viterbi_sigma=None, viterbi_cap=None,
+    viterbi_temperature=None, viterbi_occluded_motion=None, viterbi_lag=None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     py: Python<'_>,
@@ -576,7 +601,23 @@ fn evaluate(
     three_d: bool,
     scaling: &str,
     lift: Option<String>,
+    decode: &str,
+    viterbi_k: Option<usize>,
+    viterbi_sigma: Option<f32>,
+    viterbi_cap: Option<f32>,
+    viterbi_temperature: Option<f32>,
+    viterbi_occluded_motion: Option<f32>,
+    viterbi_lag: Option<usize>,
 ) -> PyResult<String> {
+    let decode = parse_decode(
+        decode,
+        viterbi_k,
+        viterbi_sigma,
+        viterbi_cap,
+        viterbi_temperature,
+        viterbi_occluded_motion,
+        viterbi_lag,
+    )?;
     let shard = Shard::new(shard.0, shard.1).map_err(py_err)?;
     let mode = parse_mode(query_mode)?;
     if let Some(p) = &write_predictions {
@@ -592,7 +633,11 @@ fn evaluate(
         Some(d) => d,
         None => default_dir(precision.as_deref())?,
     };
-    let mut opts = TrackerOptions::default();
+    let mut opts = TrackerOptions {
+        decode,
+        lag: viterbi_lag,
+        ..TrackerOptions::default()
+    };
     if let Some(n) = threads.filter(|&n| n > 0) {
         opts.threads = n;
     }

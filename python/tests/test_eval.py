@@ -24,19 +24,31 @@ def sample_queries_first(occluded, points):
 def test_tapnet_style_loop_equals_eval():
     """The README's loop: numpy arrays from a TAP-Vid pickle, tracked, scored at 256x256."""
     data = pickle.load(open(DAVIS, "rb"))
-    tracker = pointst3r.Tracker(threads=2)
-    scores = []
-    for name, v in data.items():
-        qp, keep = sample_queries_first(v["occluded"], v["points"])
-        tracks, occluded = tracker.track_tapnet(v["video"], qp)
-        s = np.array([1, 256, 256], dtype=np.float32)
-        scores.append(pointst3r.tapvid_metrics(
-            qp * s, v["occluded"][keep], v["points"][keep] * 256, occluded, tracks * 256))
-    mean = {k: np.mean([m[k] for m in scores]) for k in scores[0]}
-    report = pointst3r.evaluate(DAVIS, threads=2)
-    for k in ("average_jaccard", "average_pts_within_thresh", "occlusion_accuracy"):
+
+    def loop(tracker):
+        scores = []
+        for name, v in data.items():
+            qp, keep = sample_queries_first(v["occluded"], v["points"])
+            tracks, occluded = tracker.track_tapnet(v["video"], qp)
+            s = np.array([1, 256, 256], dtype=np.float32)
+            scores.append(pointst3r.tapvid_metrics(
+                qp * s, v["occluded"][keep], v["points"][keep] * 256, occluded, tracks * 256))
+        return {k: np.mean([m[k] for m in scores]) for k in scores[0]}
+
+    keys = ("average_jaccard", "average_pts_within_thresh", "occlusion_accuracy")
+    # The Tracker's default is the paper's argmax; evaluate's is `pointst3r eval`'s, Viterbi.
+    mean = loop(pointst3r.Tracker(threads=2))
+    report = pointst3r.evaluate(DAVIS, threads=2, decode="argmax")
+    for k in keys:
         assert mean[k] == pytest.approx(report["mean"][k], abs=1e-6), k
     assert [v["name"] for v in report["videos"]] == list(data)
+    mean_v = loop(pointst3r.Tracker(threads=2, decode="viterbi"))
+    report_v = pointst3r.evaluate(DAVIS, threads=2)
+    for k in keys:
+        assert mean_v[k] == pytest.approx(report_v["mean"][k], abs=1e-6), k
+    assert report_v["mean"] != report["mean"], "the two decoders gave the same tracks"
+    with pytest.raises(ValueError, match="viterbi"):
+        pointst3r.evaluate(DAVIS, decode="argmax", viterbi_lag=2)
 
 
 def test_shards_merge_to_the_whole(tmp_path):
@@ -60,7 +72,7 @@ def test_shards_merge_to_the_whole(tmp_path):
     # A shard written by the CLI (`eval --shard`, as the Slurm script runs it) merges with one
     # written from Python.
     cli_shard = tmp_path / "cli-shard-1.npz"
-    run_cli("eval", "--dataset", DAVIS, "--shard", "1/2", "--threads", "1", "--decode", "argmax",
+    run_cli("eval", "--dataset", DAVIS, "--shard", "1/2", "--threads", "1",
             "--write-predictions", cli_shard)
     assert pointst3r.score(DAVIS, [files[0], cli_shard])["mean"] == whole["mean"]
     with pytest.raises(ValueError, match="missing: `car`"):
@@ -109,9 +121,7 @@ def test_three_d_scores_equal_the_cli(tmp_path):
     """`eval --3d` from Python: the 3D means equal the command line's, for the model's own 3D
     positions and for lifted predictions read back with `score(three_d=True)`."""
     js = tmp_path / "cli.json"
-    # Python's evaluate decodes with the library's default (the argmax); the CLI's is Viterbi.
-    run_cli("eval", "--dataset", TAPVID3D, "--3d", "--threads", "2", "--decode", "argmax",
-            "--json", js)
+    run_cli("eval", "--dataset", TAPVID3D, "--3d", "--threads", "2", "--json", js)
     cli = json.loads(js.read_text())
     report = pointst3r.evaluate(TAPVID3D, threads=2, three_d=True)
     assert report["queries"] == "dataset"
