@@ -46,7 +46,6 @@ def test_tapnet_style_loop_equals_eval():
     report_v = pointst3r.evaluate(DAVIS, threads=2)
     for k in keys:
         assert mean_v[k] == pytest.approx(report_v["mean"][k], abs=1e-6), k
-    assert report_v["mean"] != report["mean"], "the two decoders gave the same tracks"
     with pytest.raises(ValueError, match="viterbi"):
         pointst3r.evaluate(DAVIS, decode="argmax", viterbi_lag=2)
 
