@@ -113,8 +113,10 @@ fn c_example_tracks_like_the_cli() {
     );
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(stderr.contains("frame 5: query 0 at"), "{stderr}");
+    // The C example tracks with pt3_tracker_new: the library's default, the paper's argmax
+    // (the CLI's default is the Viterbi path).
     let run = Command::new(&cli)
-        .args(["track", "--threads", "2", "--frames"])
+        .args(["track", "--threads", "2", "--decode", "argmax", "--frames"])
         .arg(&frames)
         .arg("--queries")
         .arg(&queries)
