@@ -530,16 +530,9 @@ impl PeakSearch {
         out: &mut Vec<(u32, f32)>,
     ) {
         debug_assert_eq!(scores.len(), w * h);
-        out.clear();
-        if k == 0 || w == 0 || h == 0 {
-            return;
-        }
         const B: usize = PeakSearch::BLOCK;
-        let (bands, gx) = (h.div_ceil(B), w.div_ceil(B));
-        if self.cols.len() < bands * w
-            || self.blocks.len() < bands * gx
-            || self.bins.len() != Self::BINS
-        {
+        let bands = h.div_ceil(B);
+        if self.cols.len() < bands * w {
             // A map larger than the buffers were made for (not the tracker's case).
             *self = Self::new(w, h);
         }
@@ -549,7 +542,7 @@ impl PeakSearch {
             column_maxima(self.isa, scores, w, band * B..((band + 1) * B).min(h), cols);
         }
         let cols = std::mem::take(&mut self.cols);
-        self.search(scores, &cols[..bands * w], w, h, k, out);
+        self.find_with_columns(scores, &cols[..bands * w], w, h, k, out);
         self.cols = cols;
     }
 
@@ -574,7 +567,8 @@ impl PeakSearch {
         }
         let (bands, gx) = (h.div_ceil(Self::BLOCK), w.div_ceil(Self::BLOCK));
         if self.blocks.len() < bands * gx || self.bins.len() != Self::BINS {
-            // A map larger than the buffers were made for (not the tracker's case).
+            // A map larger than the buffers were made for (not the tracker's case; `find` has
+            // sized them already).
             *self = Self::new(w, h);
         }
         self.search(scores, cols, w, h, k, out);
