@@ -571,21 +571,7 @@ impl PeakSearch {
             // sized them already).
             *self = Self::new(w, h);
         }
-        self.search(scores, cols, w, h, k, out);
-    }
-
-    /// The search from the column maxima on: block maxima, the histogram's cut, pass 2.
-    fn search(
-        &mut self,
-        scores: &[f32],
-        cols: &[f32],
-        w: usize,
-        h: usize,
-        k: usize,
-        out: &mut Vec<(u32, f32)>,
-    ) {
         const B: usize = PeakSearch::BLOCK;
-        let (bands, gx) = (h.div_ceil(B), w.div_ceil(B));
         // Block maxima and their range.
         let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
         for band in 0..bands {
