@@ -168,14 +168,15 @@ fn blocked<const NB: usize, const V: usize>(
             finite &= n <= f32::MAX;
             *i = if n > 0.0 { 1.0 / n.sqrt() } else { 0.0 };
         }
-        let one_row = p % w + V <= w;
+        // Whether the V pixels lie in one row, and where query 0's column maxima for them start.
+        let (one_row, at0) = (p % w + V <= w, cols.at(0, p));
         for (b, a) in acc.iter().enumerate() {
             let o = &mut out[b * hw + p..b * hw + p + V];
             for ((o, &a), &i) in o.iter_mut().zip(a).zip(&inv) {
                 *o = a * i;
             }
             if one_row {
-                let at = cols.at(b, p);
+                let at = at0 + b * cols.per_query;
                 for (m, &v) in cols.cols[at..at + V].iter_mut().zip(o.iter()) {
                     *m = if v > *m { v } else { *m };
                 }
@@ -283,7 +284,8 @@ unsafe fn blocked256<const NB: usize>(
         finite &= _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(nrm, max)) == 0xff;
         let pos = _mm256_cmp_ps::<_CMP_GT_OQ>(nrm, zero);
         let inv = _mm256_and_ps(_mm256_div_ps(one, _mm256_sqrt_ps(nrm)), pos);
-        let one_row = p % w + V <= w;
+        // Whether the V pixels lie in one row, and where query 0's column maxima for them start.
+        let (one_row, at0) = (p % w + V <= w, cols.at(0, p));
         for (b, &a) in acc.iter().enumerate() {
             let s = _mm256_mul_ps(a, inv);
             // SAFETY: b * hw + p + V <= NB * hw <= out.len(), checked above.
@@ -291,7 +293,7 @@ unsafe fn blocked256<const NB: usize>(
             if one_row {
                 // The 8 pixels lie in one row: their columns' maxima are 8 consecutive values
                 // (`maxps(s, m)` is `if s > m { s } else { m }` lane by lane).
-                let at = cols.at(b, p);
+                let at = at0 + b * cols.per_query;
                 let m = &mut cols.cols[at..at + V];
                 // SAFETY: `m` holds V floats.
                 unsafe {
@@ -378,7 +380,8 @@ unsafe fn blocked512<const NB: usize>(
         finite &= _mm512_cmp_ps_mask::<_CMP_LE_OQ>(nrm, max) == 0xffff;
         let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(nrm, zero);
         let inv = _mm512_maskz_div_ps(pos, one, _mm512_sqrt_ps(nrm));
-        let one_row = p % w + V <= w;
+        // Whether the V pixels lie in one row, and where query 0's column maxima for them start.
+        let (one_row, at0) = (p % w + V <= w, cols.at(0, p));
         for (b, &a) in acc.iter().enumerate() {
             let s = _mm512_mul_ps(a, inv);
             let op = out.as_mut_ptr();
@@ -386,7 +389,7 @@ unsafe fn blocked512<const NB: usize>(
             unsafe { _mm512_storeu_ps(op.add(b * hw + p), s) };
             if one_row {
                 // As the AVX2 body: 16 consecutive column maxima, `maxps(s, m)` lane by lane.
-                let at = cols.at(b, p);
+                let at = at0 + b * cols.per_query;
                 let m = &mut cols.cols[at..at + V];
                 // SAFETY: `m` holds V floats.
                 unsafe {
