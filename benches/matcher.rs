@@ -8,7 +8,8 @@
 //! alone (`Matcher::score_maps`, 32 blocks of 8 queries into one reused buffer), and the maps
 //! with the non-maximum-suppressed peak search of each (`tracker::decode::peaks`, the
 //! definition, and `PeakSearch::find_with_columns`, the tracker's, from the column maxima the
-//! maps kernel writes beside the maps, which gives the same peaks; k = 24).
+//! maps kernel writes beside the maps, which gives the same peaks; k = 48, the decoder's
+//! default), and that search alone on every query's map (`peak_search_only`).
 //!
 //! `cargo bench --bench matcher`; the "GiB/s" criterion prints for a matcher run counts the
 //! map bytes it streams (once per block of 8 queries): compare with `stream/read`.
@@ -112,7 +113,11 @@ fn bench_decode(cr: &mut Criterion) {
         DescMap::new(&d1, c, h, w).unwrap(),
         DescMap::new(&d2, c, h, w).unwrap(),
     );
-    let (n, k) = (256usize, 24usize);
+    // As the tracker searches: the decoder's default number of candidates.
+    let (n, k) = (
+        256usize,
+        pointst3r::tracker::decode::ViterbiParams::default().k,
+    );
     let mut m = Matcher::new(n, c, 1).unwrap();
     for i in 0..n {
         // a 16 x 16 grid of queries over the frame
@@ -145,8 +150,33 @@ fn bench_decode(cr: &mut Criterion) {
             assert_eq!(out, fast, "query {} (given columns)", b0 + q);
         }
     }
+    // Every query's map and column maxima at once, for the search on its own.
+    let mut all_maps = vec![0f32; n * hw];
+    let mut all_cols = vec![0f32; n * per_query];
+    for b0 in (0..n).step_by(BLOCK) {
+        m.score_maps(
+            &map2,
+            b0,
+            BLOCK,
+            &mut all_maps[b0 * hw..(b0 + BLOCK) * hw],
+            &mut all_cols[b0 * per_query..(b0 + BLOCK) * per_query],
+        )
+        .unwrap();
+    }
     let mut g = cr.benchmark_group("decode");
     g.sample_size(10);
+    g.bench_function("peak_search_only/256q", |b| {
+        b.iter(|| {
+            let mut total = 0;
+            for q in 0..n {
+                let s = &all_maps[q * hw..(q + 1) * hw];
+                let c = &all_cols[q * per_query..(q + 1) * per_query];
+                search.find_with_columns(s, c, w, h, k, &mut fast);
+                total += fast.len();
+            }
+            total
+        })
+    });
     g.bench_function("argmax_top1/256q", |b| {
         b.iter(|| m.top_k(&map2, n).unwrap()[0].index)
     });

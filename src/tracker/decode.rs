@@ -606,9 +606,21 @@ impl PeakSearch {
         };
         let visit = |r: usize, out: &mut Vec<(u32, f32)>| {
             let (band, g) = (r / gx, r % gx);
+            let (x0, x1) = (g * B, ((g + 1) * B).min(w));
             for y in band * B..((band + 1) * B).min(h) {
-                for x in g * B..((g + 1) * B).min(w) {
-                    peak_insert(scores, w, h, k, (x, y), out);
+                if x0 >= 1 && x0 + B < w && y >= 1 && y + 1 < h {
+                    // A whole row of the block with every neighbour inside the map: its
+                    // peaks as a bit mask, branch-free, then only those ranked.
+                    let mut bits = row_peaks(scores, w, x0, y);
+                    while bits != 0 {
+                        let x = x0 + bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        rank_insert(scores, k, y * w + x, out);
+                    }
+                } else {
+                    for x in x0..x1 {
+                        peak_insert(scores, w, h, k, (x, y), out);
+                    }
                 }
             }
         };
@@ -652,8 +664,53 @@ fn is_peak(scores: &[f32], w: usize, h: usize, (x, y): (usize, usize)) -> bool {
     true
 }
 
-/// [`PeakSearch::find`]'s step at (x, y): inserts it into `out` (at most `k`, ordered by score
-/// descending then index ascending) if it is a peak that ranks, in whatever order pixels come.
+/// [`is_peak`] for the [`PeakSearch::BLOCK`] pixels from (x0, y) rightwards, as bit `i` for
+/// pixel (x0 + i, y); every 3x3 neighbour must lie inside the map (1 <= x0, x0 + BLOCK < w,
+/// 1 <= y < h - 1). The same rule without branches: a neighbour at a lower index (the row
+/// above, the left one) kills at an equal score, one at a higher index only above it; NaN
+/// never kills and is never a peak.
+#[inline(always)]
+fn row_peaks(scores: &[f32], w: usize, x0: usize, y: usize) -> u32 {
+    const B: usize = PeakSearch::BLOCK;
+    let up: &[f32; B + 2] = scores[(y - 1) * w + x0 - 1..][..B + 2].try_into().unwrap();
+    let mid: &[f32; B + 2] = scores[y * w + x0 - 1..][..B + 2].try_into().unwrap();
+    let dn: &[f32; B + 2] = scores[(y + 1) * w + x0 - 1..][..B + 2].try_into().unwrap();
+    let mut bits = 0u32;
+    for i in 0..B {
+        let s = mid[i + 1];
+        #[allow(clippy::eq_op)] // `s == s`: false for NaN
+        let peak = (s == s)
+            & !(up[i] >= s)
+            & !(up[i + 1] >= s)
+            & !(up[i + 2] >= s)
+            & !(mid[i] >= s)
+            & !(mid[i + 2] > s)
+            & !(dn[i] > s)
+            & !(dn[i + 1] > s)
+            & !(dn[i + 2] > s);
+        bits |= u32::from(peak) << i;
+    }
+    bits
+}
+
+/// Inserts peak `p` into `out` (at most `k`, ordered by score descending then index
+/// ascending) if it ranks, in whatever order peaks come.
+#[inline(always)]
+fn rank_insert(scores: &[f32], k: usize, p: usize, out: &mut Vec<(u32, f32)>) {
+    let (p, s) = (p as u32, scores[p]);
+    let before = |&(i, v): &(u32, f32)| v > s || (v == s && i < p);
+    if out.len() == k && before(&out[k - 1]) {
+        return;
+    }
+    let at = out.partition_point(before);
+    if out.len() == k {
+        out.pop();
+    }
+    out.insert(at, (p, s));
+}
+
+/// [`PeakSearch::find`]'s step at (x, y): inserts it into `out` (as [`rank_insert`]) if it is
+/// a peak that ranks, in whatever order pixels come.
 #[inline(always)]
 fn peak_insert(
     scores: &[f32],
@@ -663,20 +720,15 @@ fn peak_insert(
     (x, y): (usize, usize),
     out: &mut Vec<(u32, f32)>,
 ) {
-    let p = (y * w + x) as u32;
-    let s = scores[p as usize];
-    let before = |&(i, v): &(u32, f32)| v > s || (v == s && i < p);
+    let p = y * w + x;
+    let s = scores[p];
+    let before = |&(i, v): &(u32, f32)| v > s || (v == s && i < p as u32);
     if out.len() == k && before(&out[k - 1]) {
         return;
     }
-    if !is_peak(scores, w, h, (x, y)) {
-        return;
+    if is_peak(scores, w, h, (x, y)) {
+        rank_insert(scores, k, p, out);
     }
-    let at = out.partition_point(before);
-    if out.len() == k {
-        out.pop();
-    }
-    out.insert(at, (p, s));
 }
 
 #[cfg(test)]
@@ -890,9 +942,9 @@ mod tests {
             (100, 70),
         ] {
             for levels in [0u32, 4, 50] {
-                for k in [1usize, 3, 24] {
+                for k in [1usize, 3, 24, 48] {
                     // Noise (many peaks), or a smooth field (few, as cosine maps have).
-                    let smooth = k == 3;
+                    let smooth = k == 3 || k == 48;
                     let v: Vec<f32> = (0..w * h)
                         .map(|p| {
                             let x = if smooth {
@@ -958,6 +1010,47 @@ mod tests {
                     assert_eq!(fast, want, "given columns {w}x{h} levels {levels} k {k}");
                 }
             }
+        }
+    }
+
+    /// The branch-free row test is `is_peak` on every interior row of maps with ties (few
+    /// levels), NaN, infinities and signed zeros.
+    #[test]
+    fn row_peaks_is_is_peak() {
+        let mut seed = 5u64;
+        let (w, h) = (41usize, 13usize);
+        for levels in [0u32, 2, 3, 7] {
+            let v: Vec<f32> = (0..w * h)
+                .map(|_| {
+                    let x = lcg(&mut seed);
+                    match (x * 40.0) as u32 {
+                        0 => f32::NAN,
+                        1 => f32::INFINITY,
+                        2 => f32::NEG_INFINITY,
+                        3 => -0.0,
+                        4 => 0.0,
+                        _ if levels > 0 => (x * levels as f32).floor() / levels as f32,
+                        _ => x,
+                    }
+                })
+                .collect();
+            let mut found = 0;
+            for y in 1..h - 1 {
+                for x0 in 1..w - PeakSearch::BLOCK {
+                    let bits = row_peaks(&v, w, x0, y);
+                    for i in 0..PeakSearch::BLOCK {
+                        let want = is_peak(&v, w, h, (x0 + i, y));
+                        assert_eq!(
+                            bits >> i & 1 == 1,
+                            want,
+                            "levels {levels} ({}, {y})",
+                            x0 + i
+                        );
+                        found += usize::from(want);
+                    }
+                }
+            }
+            assert!(found > 0, "levels {levels}: no peak tested");
         }
     }
 
