@@ -48,10 +48,16 @@ class PhotoPlanes:
     """The photographs of a folder (PNG / JPEG, RGB), each drawn with equal probability. With
     `teacher` (a folder `python -m pointst3r_net teacher --photos` wrote) each pair also carries
     the teacher's map of the photo warped into both views (`teach1`, `teach2`: [h, w, C] unit
-    vectors, zero off the photo), for `train --w-regress`."""
+    vectors, zero off the photo), for `train --w-regress`. A `still` share of the pairs keeps
+    camera 2 exactly at camera 1 (`train --photo-still`): the same view twice, told apart only by
+    each view's own colour jitter, so that matching learns to hold still points still on
+    photographs too (every match is the identity, to the pixel centre)."""
 
     def __init__(self, root, rel: float = CORRESPONDENCE_RELATIVE, abs_: float = CORRESPONDENCE_ABSOLUTE,
-                 teacher=None):
+                 teacher=None, still: float = 0.0):
+        if not 0.0 <= still <= 1.0:
+            raise DataError(f"still share {still}: must be in [0, 1] (--photo-still)")
+        self.still = float(still)
         self.root = Path(root)
         if not self.root.is_dir():
             raise DataError(f"{self.root}: not a folder of photographs (--photos)")
@@ -127,7 +133,10 @@ class PhotoPlanes:
         ay = 0.45 * max(0.0, world_h - span * out_h / out_w)
         look = np.array([rng.uniform(-ax, ax), rng.uniform(-ay, ay), 0.0])
         C1 = look - d * (R1.T @ np.array([0.0, 0.0, 1.0]))
-        if rng.random() < 0.5:
+        # (the still draw only when a share is set: older commands draw the same pairs as before)
+        if self.still > 0.0 and rng.random() < self.still:
+            R2, C2 = R1.copy(), C1.copy()
+        elif rng.random() < 0.5:
             # small: the camera moved by up to ~6 model pixels, turned by ~1 degree, 3 % zoom
             px = d / f
             dC = np.array([rng.uniform(-6, 6) * px, rng.uniform(-6, 6) * px, rng.uniform(-0.03, 0.03) * d])

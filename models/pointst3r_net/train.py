@@ -199,9 +199,12 @@ def train(args) -> dict:
     if args.photos:
         if not 0 < args.photo_share <= 1:
             raise SystemExit(f"error: --photo-share {args.photo_share}: must be a share in (0, 1]")
-        photos = (args.photo_share, PhotoPlanes(args.photos, ds.rel, ds.abs, teacher=args.photo_teacher))
-    elif args.photo_share or args.photo_teacher:
-        raise SystemExit("error: --photo-share and --photo-teacher need --photos")
+        if not 0 <= args.photo_still <= 1:
+            raise SystemExit(f"error: --photo-still {args.photo_still}: must be a share in [0, 1]")
+        photos = (args.photo_share, PhotoPlanes(args.photos, ds.rel, ds.abs, teacher=args.photo_teacher,
+                                                still=args.photo_still))
+    elif args.photo_share or args.photo_teacher or args.photo_still:
+        raise SystemExit("error: --photo-share, --photo-still and --photo-teacher need --photos")
     if args.photo_teacher and args.w_regress <= 0 and args.w_distill <= 0:
         raise SystemExit("error: --photo-teacher given but --w-regress and --w-distill are 0: nothing would use it")
     teacher = None
@@ -436,6 +439,9 @@ def build_parser():
     ap.add_argument("--photos", help="folder of photographs (PNG / JPEG): a share of the pairs is one of them on a "
                     "plane seen by two cameras, with exact correspondences (pointst3r_net/planes.py)")
     ap.add_argument("--photo-share", type=float, default=0.0, help="with --photos: the share of such pairs")
+    ap.add_argument("--photo-still", type=float, default=0.0,
+                    help="with --photos: the share of photo pairs whose second camera is the first one (zero "
+                         "motion, each view its own colour jitter): still points of a still camera")
     ap.add_argument("--photo-teacher", help="with --photos: the teacher's maps of those photographs (python -m "
                     "pointst3r_net teacher --photos), warped into both views of each photo pair for --w-regress")
     ap.add_argument("--pointmap-every", type=int, default=1,

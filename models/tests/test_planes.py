@@ -63,6 +63,33 @@ def test_matches_land_on_the_same_colour(photos, crop):
         assert tg["meta"][0].startswith("photo:")
 
 
+@pytest.mark.parametrize("crop", [None, (128, 96)])
+def test_still_pairs_are_the_identity(tmp_path, crop):
+    """With still=1 camera 2 is camera 1: the same image twice (without colour jitter), every
+    pixel matched to its own centre; still=0 draws exactly the pairs of a PhotoPlanes without
+    the option (older commands reproduce)."""
+    for i in range(2):
+        _photo(tmp_path / f"p{i}.png", seed=i)
+    still = PhotoPlanes(tmp_path, still=1.0)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        tg = still.load_pair(rng, 256, 192, crop=crop, augment=False)
+        h, w = tg["img1"].shape[:2]
+        np.testing.assert_array_equal(tg["img1"], tg["img2"])
+        np.testing.assert_array_equal(tg["m1"], tg["m2"])
+        centres = np.stack([tg["m1"] % w, tg["m1"] // w], axis=1) + 0.5
+        np.testing.assert_allclose(tg["m2xy"], centres, atol=1e-3)
+        assert len(tg["m1"]) > 0.3 * w * h
+    jittered = still.load_pair(np.random.default_rng(8), 256, 192, crop=crop)
+    assert not np.array_equal(jittered["img1"], jittered["img2"])
+    a = PhotoPlanes(tmp_path).load_pair(np.random.default_rng(9), 256, 192, crop=crop)
+    b = PhotoPlanes(tmp_path, still=0.0).load_pair(np.random.default_rng(9), 256, 192, crop=crop)
+    np.testing.assert_array_equal(a["img2"], b["img2"])
+    np.testing.assert_array_equal(a["m2xy"], b["m2xy"])
+    with pytest.raises(DataError, match="--photo-still"):
+        PhotoPlanes(tmp_path, still=1.5)
+
+
 def test_pointmaps_lie_on_one_plane(photos):
     """Both views' points (in camera 1) lie on a single plane: the photo's."""
     tg = photos.load_pair(np.random.default_rng(5), 256, 192, augment=False)
