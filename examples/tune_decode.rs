@@ -5,14 +5,15 @@
 //! and for measuring the chosen ones on val at the price of one tracking run.
 //!
 //! ```text
-//! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG][,occ=O] ...]
+//! cargo run --release --example tune_decode -- DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG][,occ=O][,stay=1] ...]
 //! ```
 //!
 //! A fifth value (or `lag=L`) scores the streaming decoder with that fixed lag (`track
 //! --lag`), simulated over the same candidates frame by frame
 //! (`PointTracker::tracks_decoded_lag`); `occ=O` charges steps across frames the visibility
 //! head calls occluded O times the motion cost (without it: 0, free, the 2026-12-17
-//! decoding). `TUNE_REFINE=1` tracks with sub-pixel refinement (`track --refine`).
+//! decoding); `stay=1` keeps the query's own position among the candidates (`track
+//! --viterbi-stay true`; the sets with it track once more). `TUNE_REFINE=1` tracks with sub-pixel refinement (`track --refine`).
 //!
 //! Writes `OUT_DIR/decode_<i>.npz` (the predictions, `pointst3r eval --predictions` layout)
 //! and prints one row per decoding: delta_avg, AJ, OA, < 1 / < 2 px, and the dynamic /
@@ -53,29 +54,43 @@ impl Tracker for Multi {
                 y: r[1],
             })
             .collect();
-        let opts = TrackerOptions {
-            decode: Decode::Viterbi(ViterbiParams {
-                k: self.kmax,
-                ..Default::default()
-            }),
-            frames_hint: frames.len(),
-            refine: self.refine,
-            ..TrackerOptions::default()
-        };
-        let size = frames[0].dimensions();
-        let mut pt = PointTracker::new(self.net.clone(), size, &q, opts)?;
-        pt.push_frames(&frames)?;
+        // The candidates differ with `stay` (the query's own position among them), so one
+        // tracking run per value the sets use; the argmax decodes from the first.
+        let stays = |d: &Decode| matches!(d, Decode::Viterbi(p) if p.stay);
         let mut first = None;
-        for (d, w) in self.decodes.iter().zip(&mut self.writers) {
-            let pred = match d {
-                (Decode::Viterbi(p), Some(lag)) => pt.tracks_decoded_lag(p, *lag)?,
-                (d, _) => pt.tracks_decoded(d)?,
+        for stay in [false, true] {
+            let ours: Vec<usize> = (0..self.decodes.len())
+                .filter(|&i| stays(&self.decodes[i].0) == stay)
+                .collect();
+            if ours.is_empty() {
+                continue;
             }
-            .to_prediction();
-            w.add(video, queries, &pred)?;
-            first.get_or_insert(pred);
+            let opts = TrackerOptions {
+                decode: Decode::Viterbi(ViterbiParams {
+                    k: self.kmax,
+                    stay,
+                    ..Default::default()
+                }),
+                frames_hint: frames.len(),
+                refine: self.refine,
+                ..TrackerOptions::default()
+            };
+            let size = frames[0].dimensions();
+            let mut pt = PointTracker::new(self.net.clone(), size, &q, opts)?;
+            pt.push_frames(&frames)?;
+            for i in ours {
+                let pred = match &self.decodes[i] {
+                    (Decode::Viterbi(p), Some(lag)) => pt.tracks_decoded_lag(p, *lag)?,
+                    (d, _) => pt.tracks_decoded(d)?,
+                }
+                .to_prediction();
+                self.writers[i].add(video, queries, &pred)?;
+                if i == 0 {
+                    first = Some(pred);
+                }
+            }
         }
-        Ok(first.expect("at least the argmax"))
+        Ok(first.expect("the argmax decodes from the first run"))
     }
 }
 
@@ -98,7 +113,7 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 3 {
         anyhow::bail!(
-            "usage: tune_decode DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG][,occ=O] ...]"
+            "usage: tune_decode DATASET MODEL OUT_DIR [K,SIGMA,CAP,TEMP[,LAG][,occ=O][,stay=1] ...]"
         );
     }
     let (dataset, model, out) = (
@@ -130,6 +145,7 @@ fn main() -> anyhow::Result<()> {
             cap: num(parts[2])?,
             temperature: num(parts[3])?,
             occluded_motion: 0.0,
+            stay: false,
         };
         let mut lag = None;
         for x in &parts[4..] {
@@ -137,6 +153,7 @@ fn main() -> anyhow::Result<()> {
                 None => lag = Some(num(x)? as usize),
                 Some(("lag", v)) => lag = Some(num(v)? as usize),
                 Some(("occ", v)) => p.occluded_motion = num(v)?,
+                Some(("stay", v)) => p.stay = num(v)? != 0.0,
                 Some((key, _)) => anyhow::bail!("{s}: unknown value {key}"),
             }
         }
@@ -183,7 +200,7 @@ fn main() -> anyhow::Result<()> {
         let name = match d {
             (Decode::Argmax, _) => "argmax".to_string(),
             (Decode::Viterbi(p), lag) => format!(
-                "viterbi k {} sigma {} cap {} temp {}{}{}",
+                "viterbi k {} sigma {} cap {} temp {}{}{}{}",
                 p.k,
                 p.sigma,
                 p.cap,
@@ -193,7 +210,8 @@ fn main() -> anyhow::Result<()> {
                 } else {
                     String::new()
                 },
-                lag.map_or(String::new(), |l| format!(", lag {l}"))
+                lag.map_or(String::new(), |l| format!(", lag {l}")),
+                if p.stay { ", stay" } else { "" }
             ),
         };
         println!(

@@ -81,6 +81,30 @@ fn track_decodes_with_viterbi_by_default_and_argmax_is_a_flag_away() {
 }
 
 #[test]
+fn viterbi_stay_is_a_flag_with_a_value() {
+    let t = tempfile::tempdir().unwrap();
+    let (d, off, on) = (
+        t.path().join("default.csv"),
+        t.path().join("off.csv"),
+        t.path().join("on.csv"),
+    );
+    for (out, extra) in [
+        (&d, &[][..]),
+        (&off, &["--viterbi-stay", "false"][..]),
+        (&on, &["--viterbi-stay", "true"][..]),
+    ] {
+        let (ok, text) = track(out, extra);
+        assert!(ok, "{text}");
+    }
+    let read = |p: &Path| std::fs::read_to_string(p).unwrap();
+    assert_eq!(read(&d), read(&off), "off is the default");
+    let bad = t.path().join("bad.csv");
+    let (ok, text) = track(&bad, &["--viterbi-stay", "maybe"]);
+    assert!(!ok && text.contains("--viterbi-stay"), "{text}");
+    assert!(!bad.exists());
+}
+
+#[test]
 fn the_papers_protocol_decodes_with_the_argmax() {
     let t = tempfile::tempdir().unwrap();
     let ds = root()

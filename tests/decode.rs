@@ -358,3 +358,57 @@ fn lag_decoded_from_kept_candidates_equals_the_stream() {
         }
     }
 }
+
+/// With `stay` the query's own position (as given) is a candidate in every frame: with the
+/// appearance cost all but off (a huge temperature) and a tiny motion scale the path takes the
+/// candidate nearest the query, which is then the query itself in every frame, to the bit;
+/// without it the nearest peak, which for most points is not. Slot 0 stays the argmax, so the
+/// provisional points do not change.
+#[test]
+fn stay_puts_the_query_among_every_frames_candidates() {
+    let net = net();
+    let frames = clip(12);
+    let size = frames[0].dimensions();
+    let q = queries(size);
+    let run = |stay: bool| {
+        let p = ViterbiParams {
+            temperature: 1e9,
+            sigma: 0.01,
+            stay,
+            ..Default::default()
+        };
+        let opts = TrackerOptions {
+            decode: Decode::Viterbi(p),
+            threads: 2,
+            ..TrackerOptions::default()
+        };
+        let mut t = PointTracker::new(net.clone(), size, &q, opts).unwrap();
+        t.push_frames(&frames).unwrap();
+        // Candidates made without (with) the query's position cannot be decoded with (without).
+        let other = Decode::Viterbi(ViterbiParams { stay: !stay, ..p });
+        let e = t.tracks_decoded(&other).unwrap_err().to_string();
+        assert!(e.contains("stay"), "{e}");
+        let provisional: Vec<Vec<(f32, f32)>> = (0..frames.len())
+            .map(|f| t.frame(f).unwrap().iter().map(|p| (p.x, p.y)).collect())
+            .collect();
+        (t.tracks().unwrap(), provisional)
+    };
+    let ((plain, prov_plain), (stay, prov_stay)) = (run(false), run(true));
+    assert_eq!(
+        prov_plain, prov_stay,
+        "stay changed the provisional (argmax) points"
+    );
+    let mut off = 0;
+    for (i, qi) in q.iter().enumerate() {
+        for f in 0..stay.num_frames() {
+            let s = stay.get(i, f);
+            assert_eq!((s.x, s.y), (qi.x, qi.y), "query {i} frame {f}");
+            let p = plain.get(i, f);
+            off += usize::from(f != qi.t && (p.x, p.y) != (qi.x, qi.y));
+        }
+    }
+    assert!(
+        off > q.len(),
+        "without stay only {off} points sat exactly on their query"
+    );
+}

@@ -404,6 +404,7 @@ pub unsafe extern "C" fn pt3_tracker_new_viterbi(
         cap: v.cap,
         temperature: v.temperature,
         occluded_motion: v.occluded_motion,
+        ..ViterbiParams::default()
     };
     if let Err(e) = p.validate() {
         return guard(|| Err(invalid(e)));

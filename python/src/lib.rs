@@ -197,6 +197,7 @@ fn parse_decode(
                 cap: viterbi_cap.unwrap_or(d.cap),
                 temperature: viterbi_temperature.unwrap_or(d.temperature),
                 occluded_motion: viterbi_occluded_motion.unwrap_or(d.occluded_motion),
+                ..d
             };
             p.validate().map_err(PyValueError::new_err)?;
             Decode::Viterbi(p)

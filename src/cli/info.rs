@@ -69,7 +69,8 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
     println!(
         "decoders: viterbi (the default of track and eval: a path through each query's {} best \
          local maxima per frame, motion sigma {} px / cap {} px at 256 wide, temperature {}, \
-         steps across frames called occluded charged {} of the motion cost; offline, or \
+         steps across frames called occluded charged {} of the motion cost, the query's own \
+         position among the candidates: {} (--viterbi-stay); offline, or \
          streaming with --lag L: each frame final L frames after it arrives; track takes lag {} \
          when the offline candidates would pass {} GiB); argmax (--decode argmax: each frame's \
          cosine argmax on its own, the paper's; --protocol pointst3r always)",
@@ -78,6 +79,7 @@ pub fn cmd_info(a: InfoArgs) -> Result<()> {
         v.cap,
         v.temperature,
         v.occluded_motion,
+        if v.stay { "yes" } else { "no" },
         super::AUTO_LAG,
         super::OFFLINE_CANDIDATE_BUDGET >> 30
     );

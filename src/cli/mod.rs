@@ -44,6 +44,11 @@ pub struct DecodeArgs {
     /// occlusion; 1: the head's call plays no part in the path).
     #[arg(long, default_value_t = ViterbiParams::default().occluded_motion)]
     pub viterbi_occluded_motion: f32,
+    /// Viterbi: the query's own position is always a candidate (its pixel's cosine as its
+    /// score), so a point that does not move can stay put whatever the map's peaks.
+    #[arg(long, value_name = "BOOL", default_value_t = ViterbiParams::default().stay,
+          action = clap::ArgAction::Set)]
+    pub viterbi_stay: bool,
     /// Viterbi, streaming: fixed-lag smoothing, each frame's points final L frames after it
     /// arrives (0: at once), as a live stream would get them, with candidates kept for the
     /// last L + 1 frames only; without it, the offline path over the whole video (`track` takes
@@ -127,6 +132,7 @@ impl DecodeArgs {
                     cap: self.viterbi_cap,
                     temperature: self.viterbi_temperature,
                     occluded_motion: self.viterbi_occluded_motion,
+                    stay: self.viterbi_stay,
                 };
                 if let Err(e) = p.validate() {
                     // "viterbi sigma -1 ..." -> "--viterbi-sigma -1 ...".
@@ -248,6 +254,7 @@ mod tests {
             viterbi_cap: p.cap,
             viterbi_temperature: p.temperature,
             viterbi_occluded_motion: p.occluded_motion,
+            viterbi_stay: p.stay,
             lag,
         }
     }

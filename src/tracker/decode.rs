@@ -14,7 +14,9 @@
 //!   `occluded_motion` times that: 0 makes such steps free (the head's call as the occluded
 //!   state: a point that disappears can be re-found anywhere after the occlusion); the
 //!   default, 1, charges them like any other, since with today's visibility head (OA below
-//!   the all-visible floor) free steps let tracks jump more often than they re-find a point.
+//!   the all-visible floor) free steps let tracks jump more often than they re-find a point;
+//! - with `stay`, the query's own position is a candidate in every frame (its pixel's cosine
+//!   as its score), so a point that does not move can keep its place whatever the peaks.
 //!
 //! The path minimises the summed cost exactly (Viterbi: `O(frames k^2)` per query). Offline
 //! ([`viterbi_chain`] over the whole video) or streaming ([`LagChains`]: fixed-lag smoothing,
@@ -72,6 +74,11 @@ pub struct ViterbiParams {
     /// occluded pays (0: such steps are free, so the point can be re-found anywhere after an
     /// occlusion; 1: the head's call plays no part in the path).
     pub occluded_motion: f32,
+    /// Whether the query's own position (as given) is always among a frame's candidates, with
+    /// the cosine of its pixel there, in place of the weakest peak: a point of a still
+    /// camera's background can then stay exactly where it was queried even when the map's
+    /// peaks lie elsewhere (when a moving object has passed over it, say).
+    pub stay: bool,
 }
 
 impl Default for ViterbiParams {
@@ -86,6 +93,7 @@ impl Default for ViterbiParams {
             cap: 40.0,
             temperature: 0.03,
             occluded_motion: 1.0,
+            stay: false,
         }
     }
 }
@@ -670,6 +678,7 @@ fn is_peak(scores: &[f32], w: usize, h: usize, (x, y): (usize, usize)) -> bool {
 /// above, the left one) kills at an equal score, one at a higher index only above it; NaN
 /// never kills and is never a peak.
 #[inline(always)]
+#[allow(clippy::neg_cmp_op_on_partial_ord)] // the negations are the rule: NaN never kills
 fn row_peaks(scores: &[f32], w: usize, x0: usize, y: usize) -> u32 {
     const B: usize = PeakSearch::BLOCK;
     let up: &[f32; B + 2] = scores[(y - 1) * w + x0 - 1..][..B + 2].try_into().unwrap();
@@ -797,6 +806,7 @@ mod tests {
                 temperature: 0.01 + 0.1 * lcg(&mut seed),
                 // Free occluded steps, the full motion cost, or a share of it.
                 occluded_motion: [0.0, 1.0, lcg(&mut seed)][case % 3],
+                stay: false,
             };
             let scale = 0.5 + lcg(&mut seed);
             let cands: Vec<Vec<Candidate>> = (0..n)
@@ -860,6 +870,7 @@ mod tests {
             cap: 40.0,
             temperature: 0.05,
             occluded_motion: 0.0,
+            stay: false,
         };
         // Frame 0: a distractor 30 px away scores a little higher than the true point 1 px
         // away: the path takes the near one.

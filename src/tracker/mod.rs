@@ -226,6 +226,7 @@ impl PointTracker {
             scale: (1.0 / sx, 1.0 / sy),
             k: kk,
             viterbi,
+            stay: matches!(opts.decode, Decode::Viterbi(p) if p.stay),
             maps: if viterbi {
                 vec![0.0; BLOCK * wi * hi]
             } else {
@@ -689,6 +690,16 @@ impl PointTracker {
                 p.k,
                 p.k,
                 if self.pm.viterbi { self.pm.k } else { 0 }
+            )));
+        }
+        // The query's own position is a candidate made while tracking (in the last slot when
+        // the peaks fill them): decoding cannot add it, drop it, or read fewer slots with it.
+        if p.stay != self.pm.stay || (p.stay && p.k != self.pm.k) {
+            return Err(Error::Invalid(format!(
+                "Viterbi decoding with stay {} and {} candidates: this tracker made its \
+                 candidates with stay {} and {} (set up the tracker with the stay you decode with, \
+                 and with stay the same k)",
+                p.stay, p.k, self.pm.stay, self.pm.k
             )));
         }
         Ok(())

@@ -46,6 +46,8 @@ pub(super) struct PairMatcher {
     pub(super) search: PeakSearch,
     /// Whether candidates are kept for the Viterbi decoder.
     pub(super) viterbi: bool,
+    /// Whether the query's own position is always a candidate ([`ViterbiParams::stay`](super::decode::ViterbiParams::stay)).
+    pub(super) stay: bool,
 }
 
 /// `[H*W, C]` -> `[C, H*W]`, in blocks of 64 pixels (a block's reads stay in L1 and each
@@ -207,8 +209,26 @@ impl PairMatcher {
                             xyz,
                         };
                     }
-                    let best = cs[0];
                     let px = group.pixel[k];
+                    // The query's own position (as given, so a still point does not move by
+                    // a fraction of a pixel either), scored by its pixel's cosine, in the first
+                    // free slot, else in place of the weakest peak (slot 0, the best, stays the
+                    // argmax; with k 1 there is no room).
+                    let slot = self.peaks.len().min(kk - 1);
+                    if self.stay && slot > 0 {
+                        let mut xyz = [f32::NAN; 3];
+                        if let Some(pm) = pm {
+                            xyz.copy_from_slice(&pm.pts3d2()[px * 3..px * 3 + 3]);
+                        }
+                        let (x, y) = group.orig[k];
+                        cs[slot] = Candidate {
+                            x,
+                            y,
+                            score: s[px],
+                            xyz,
+                        };
+                    }
+                    let best = cs[0];
                     let visible = vis.is_some_and(|v| v[px] > 0.0);
                     if let Some(pm) = pm {
                         // As the argmax path: the latest pair's estimate.
