@@ -160,6 +160,15 @@ def test_photo_teacher_roundtrip_and_training(photos, tmp_path, monkeypatch):
     assert all(0 < x["regress"] < 2 and x["n_static"] > 0 for x in h)
     with pytest.raises(SystemExit, match="need --photos"):
         train(_args(data, tmp_path / "r2", "--steps", "1", "--photo-share", "0.5"))
+    with pytest.raises(SystemExit, match="need --photos"):
+        train(_args(data, tmp_path / "r5", "--steps", "1", "--photo-still", "0.5"))
+    with pytest.raises(SystemExit, match="--photo-still 2"):
+        train(_args(data, tmp_path / "r6", "--steps", "1", "--photos", str(photos.root), "--photo-share", "1",
+                    "--photo-still", "2"))
+    # still photo pairs train too (every pair one: every match the identity)
+    h = train(_args(data, tmp_path / "r7", "--steps", "2", "--photos", str(photos.root), "--photo-share", "1",
+                    "--photo-still", "1"))["history"]
+    assert all(x["n_static"] > 0 for x in h)
     with pytest.raises(SystemExit, match="nothing would use it"):
         train(_args(data, tmp_path / "r4", "--steps", "1", "--photos", str(photos.root), "--photo-share", "1",
                     "--photo-teacher", str(out)))
