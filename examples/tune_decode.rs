@@ -55,12 +55,21 @@ impl Tracker for Multi {
             })
             .collect();
         // The candidates differ with `stay` (the query's own position among them), so one
-        // tracking run per value the sets use; the argmax decodes from the first.
+        // tracking run per value the sets use; the argmax (slot 0, the same either way) decodes
+        // from the first of them.
         let stays = |d: &Decode| matches!(d, Decode::Viterbi(p) if p.stay);
+        let plain_sets = self.decodes[1..].iter().any(|d| !stays(&d.0));
+        let argmax_with = !plain_sets && self.decodes.len() > 1;
         let mut first = None;
         for stay in [false, true] {
             let ours: Vec<usize> = (0..self.decodes.len())
-                .filter(|&i| stays(&self.decodes[i].0) == stay)
+                .filter(|&i| {
+                    if i == 0 {
+                        stay == argmax_with
+                    } else {
+                        stays(&self.decodes[i].0) == stay
+                    }
+                })
                 .collect();
             if ours.is_empty() {
                 continue;
