@@ -156,15 +156,47 @@ def plot_losses(history, path):
     plt.close(fig)
 
 
-def save_ckpt(path, net, opt, step, history, args_dict, proj=None):
+class Ema:
+    """Exponential moving average of the network's weights (`--ema DECAY`): after every
+    optimiser step, `avg = d * avg + (1 - d) * weights` for every floating-point entry of the
+    state dict, with `d = min(DECAY, (1 + n) / (10 + n))` after the run's n-th update so early
+    averages are not dominated by the starting weights. Kept in float32 beside the network
+    (14.6 M parameters of `small`: 58 MB), saved in `last.pth` for --resume and written as
+    RUN_DIR/ema_<step>.pth beside each snapshot (same layout, so export and the learning curve
+    read it like any snapshot)."""
+
+    def __init__(self, net, decay: float, state=None, updates: int = 0):
+        self.decay = float(decay)
+        self.updates = int(updates)
+        src = state if state is not None else net.state_dict()
+        self.avg = {k: v.detach().clone().float() for k, v in src.items() if v.is_floating_point()}
+
+    @torch.no_grad()
+    def update(self, net):
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        self.updates += 1
+        for k, v in net.state_dict().items():
+            if k in self.avg:
+                self.avg[k].mul_(d).add_(v.detach().float(), alpha=1 - d)
+
+    def state_dict(self, net):
+        """The averaged weights in the network's own state-dict layout (non-float entries as the
+        network has them)."""
+        return {k: (self.avg[k].to(v.dtype) if k in self.avg else v) for k, v in net.state_dict().items()}
+
+
+def save_ckpt(path, net, opt, step, history, args_dict, proj=None, ema=None):
     """`proj`: the regression term's learned map, kept for --resume under "regress_proj" (a
-    training device only: never exported)."""
+    training device only: never exported). `ema`: the weight average (--ema), under "ema" with
+    its update count."""
     tmp = Path(str(path) + ".tmp")
     ck = {"model": net.state_dict(), "args": {"model": model_args_string(net.cfg)},
           "config": net.cfg.to_dict(), "optimizer": opt.state_dict(), "step": step,
           "history": history, "train_args": args_dict}
     if proj is not None:
         ck["regress_proj"] = proj.state_dict()
+    if ema is not None:
+        ck["ema"] = {"weights": ema.avg, "updates": ema.updates, "decay": ema.decay}
     torch.save(ck, tmp)
     os.replace(tmp, path)
 
@@ -262,6 +294,9 @@ def train(args) -> dict:
     strides = [int(s) for s in args.strides.split(",")]
     start, history = 0, []
     last = out / "last.pth"
+    if not 0 <= args.ema < 1:
+        raise SystemExit(f"error: --ema {args.ema}: the decay must be in [0, 1) (0 = off)")
+    ema = Ema(net, args.ema) if args.ema else None
     if args.resume:
         if not last.is_file():
             raise SystemExit(f"error: --resume but {last} does not exist")
@@ -273,6 +308,10 @@ def train(args) -> dict:
             proj.load_state_dict(ck["regress_proj"])
         opt.load_state_dict(ck["optimizer"])
         start, history = int(ck["step"]), list(ck["history"])
+        if args.ema:
+            if "ema" not in ck:
+                raise SystemExit(f"error: --resume --ema: {last} has no 'ema' (written without --ema)")
+            ema = Ema(net, args.ema, state=ck["ema"]["weights"], updates=ck["ema"]["updates"])
         print(f"resumed from {last} at step {start}")
     elif last.exists() and not args.force:
         raise SystemExit(f"error: {last} exists: use --resume to continue or --force to start over")
@@ -333,6 +372,8 @@ def train(args) -> dict:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params + (list(proj.parameters()) if proj is not None else []), args.clip)
         opt.step()
+        if ema is not None:
+            ema.update(net)
         logs.update(step=step, lr=opt.param_groups[0]["lr"], time=round(time.time() - t0, 2),
                     pairs=(step + 1) * args.batch, size=list(batch["img1"].shape[-2:][::-1]),
                     pointmap=bool(run_pm), dyn_ratio=lcfg.dyn_ratio)
@@ -349,16 +390,18 @@ def train(args) -> dict:
                   + (f"rg {logs['regress']:.3f} " if "regress" in logs else "") +
                   f"t {logs['time']:.0f}s", flush=True)
         if (step + 1) % args.save_every == 0 or step == args.steps - 1:
-            save_ckpt(last, net, opt, step + 1, history, vars(args), proj)
+            save_ckpt(last, net, opt, step + 1, history, vars(args), proj, ema)
             plot_losses(history, out / "loss.png")
         if args.snapshot_every and (step + 1) % args.snapshot_every == 0:
             # weights only (no optimiser): the learning-curve points (models/tools/learning_curve.py)
-            snap = out / f"snap_{step + 1:06d}.pth"
-            tmp = Path(str(snap) + ".tmp")
-            torch.save({"model": net.state_dict(), "args": {"model": model_args_string(net.cfg)},
-                        "config": net.cfg.to_dict(), "step": step + 1, "pairs": (step + 1) * args.batch,
-                        "time": round(time.time() - t0, 1)}, tmp)
-            os.replace(tmp, snap)
+            kinds = [("snap", net.state_dict())] + ([("ema", ema.state_dict(net))] if ema is not None else [])
+            for kind, weights in kinds:
+                snap = out / f"{kind}_{step + 1:06d}.pth"
+                tmp = Path(str(snap) + ".tmp")
+                torch.save({"model": weights, "args": {"model": model_args_string(net.cfg)},
+                            "config": net.cfg.to_dict(), "step": step + 1, "pairs": (step + 1) * args.batch,
+                            "time": round(time.time() - t0, 1)}, tmp)
+                os.replace(tmp, snap)
     log_f.close()
     if pre:
         pre.close()
@@ -463,6 +506,9 @@ def build_parser():
     ap.add_argument("--snapshot-every", type=int, default=0,
                     help="also keep the weights every N steps as RUN_DIR/snap_<step>.pth (learning curve)")
     ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--ema", type=float, default=0.0,
+                    help="keep an exponential moving average of the weights with this decay (e.g. 0.999; 0 = off): "
+                         "saved in last.pth and as RUN_DIR/ema_<step>.pth beside each snapshot")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--force", action="store_true")
     return ap

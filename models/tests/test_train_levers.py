@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from pointst3r_net.checkpoint import load_checkpoint
 from pointst3r_net.config import get_config
 from pointst3r_net.data import DataError, SynthDataset, crop_window, jitter_box, load_pair, pack_dataset, sample_pair
 from pointst3r_net.model import build_model
@@ -279,3 +280,39 @@ def test_shift_probe_scores_a_known_answer(data):
     assert still[0]["lt1"] == 1.0
     for dx in (3, 8):
         assert still[dx]["lt2"] == 0.0 and still[dx]["median"] == dx
+
+
+def test_ema_is_the_running_average_and_resumes(data, tmp_path):
+    """--ema: ema_<step>.pth holds the d_n-weighted average of every step's weights
+    (d_n = min(decay, (1 + n) / (10 + n))), computed here by hand from the per-step snapshots;
+    --resume continues the average exactly; a decay outside [0, 1) is refused."""
+    decay = 0.6
+    run = tmp_path / "a"
+    train(_args(data, run, "--steps", "6", "--snapshot-every", "1", "--ema", str(decay)))
+    torch.manual_seed(0)  # train's --seed 0 before it builds the network
+    init = build_model(get_config("tiny")).state_dict()
+    key = "dec_blocks.0.attn.qkv.weight"
+    avg = init[key].clone().float()
+    for n in range(6):
+        w = torch.load(run / f"snap_{n + 1:06d}.pth", weights_only=True)["model"][key]
+        d = min(decay, (1 + n) / (10 + n))
+        avg = d * avg + (1 - d) * w.float()
+    e6 = torch.load(run / "ema_000006.pth", weights_only=True)
+    assert e6["step"] == 6 and e6["pairs"] == 12 and "optimizer" not in e6
+    torch.testing.assert_close(e6["model"][key], avg, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(e6["model"][key], w)
+    assert len(list(run.glob("ema_*.pth"))) == 6
+    # stopped at step 3 (inside the warm-up, so the schedule does not depend on --steps) and
+    # resumed: the same average as the run that was not interrupted
+    extra = ["--save-every", "3", "--snapshot-every", "3", "--ema", str(decay)]
+    train(_args(data, tmp_path / "b", "--steps", "3", *extra))
+    train(_args(data, tmp_path / "b", "--steps", "6", "--resume", *extra))
+    torch.testing.assert_close(torch.load(tmp_path / "b" / "ema_000006.pth", weights_only=True)["model"][key],
+                               e6["model"][key], rtol=1e-5, atol=1e-7)
+    # the average loads as a checkpoint
+    assert load_checkpoint(build_model(get_config("tiny")), run / "ema_000006.pth").missing == []
+    with pytest.raises(SystemExit, match="--ema"):
+        train(_args(data, tmp_path / "c", "--steps", "1", "--ema", "1.0"))
+    train(_args(data, tmp_path / "d", "--steps", "1"))
+    with pytest.raises(SystemExit, match="no 'ema'"):
+        train(_args(data, tmp_path / "d", "--steps", "2", "--resume", "--ema", "0.9"))

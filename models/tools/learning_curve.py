@@ -6,6 +6,7 @@ CPU hours on the top axis).
 
     python models/tools/learning_curve.py --run runs/X --val data/val2 --out runs/X/curve [--watch]
 
+--glob 'ema_*.pth' scores the weight averages `train --ema` writes beside the snapshots instead.
 --watch keeps polling for new snapshots until RUN_DIR/last.pth holds the run's final step.
 Snapshots already on the curve are skipped, so the script can be stopped and restarted.
 """
@@ -91,6 +92,7 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--binary", default=str(ROOT / "target" / "release" / "pointst3r"))
+    ap.add_argument("--glob", default="snap_*.pth", help="which weights of RUN_DIR to score (ema_*.pth: train --ema)")
     ap.add_argument("--watch", action="store_true")
     ap.add_argument("--poll", type=float, default=30.0)
     a = ap.parse_args(argv)
@@ -107,7 +109,7 @@ def main(argv=None):
                 if line.strip():
                     p = json.loads(line)
                     done[p["snapshot"]] = p
-        for snap in sorted(run.glob("snap_*.pth")):
+        for snap in sorted(run.glob(a.glob)):
             if snap.name in done:
                 continue
             meta = torch.load(snap, map_location="cpu", weights_only=True)
@@ -125,7 +127,7 @@ def main(argv=None):
         if last.exists():
             ck = torch.load(last, map_location="cpu", weights_only=False)
             if int(ck["step"]) >= int(ck["train_args"]["steps"]) and all(
-                    s.name in done for s in run.glob("snap_*.pth")):
+                    s.name in done for s in run.glob(a.glob)):
                 break
         time.sleep(a.poll)
     plot(list(done.values()), out / "curve.png", f"learning curve: {run.name} on {Path(a.val).name}")
