@@ -150,7 +150,8 @@ def score_tracks(frames, med, tracks, tol=10.0, px=16.0):
         step = np.linalg.norm(tr[:, 1:] - tr[:, :-1], axis=-1) * scale
         both = cells[:, 1:] & cells[:, :-1]
         bp = both & passed[:, None]
-        rows.append({"name": name, "within": within, "mean": float(np.mean(within)),
+        jump_segments = [(tr[i, t], tr[i, t + 1]) for i, t in zip(*np.nonzero(both & (step > px)))]
+        rows.append({"name": name, "segments": jump_segments, "within": within, "mean": float(np.mean(within)),
                      "median_px": float(np.median(err[cells])), "jumps": int((both & (step > px)).sum()),
                      "steps": int(both.sum()), "jumps_passed": int((bp & (step > px)).sum()),
                      "steps_passed": int(bp.sum())})
@@ -181,6 +182,37 @@ def score(a):
         print(f"| {r['name']} | " + " | ".join(f"{v:.2f}" for v in r["within"]) + f" | {r['mean']:.2f} | "
               f"{r['median_px']:.2f} | {j} of {s} ({100.0 * j / max(s, 1):.2f} %) | "
               f"{jp} of {sp} ({100.0 * jp / max(sp, 1):.2f} %) |")
+    if a.plot:
+        plot(med, load_tracks(a.tracks[0])[0], cells, rows, a.plot, a.labels)
+
+
+def plot(med, q, cells, rows, path, labels=None):
+    """One panel per tracks file: the median background, the queries (green: still background
+    in every frame, orange: passed over), and every jump as a red segment."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = labels.split(",") if labels else [Path(r["name"]).stem for r in rows]
+    if len(names) != len(rows):
+        raise SystemExit(f"error: --labels: {len(names)} labels for {len(rows)} tracks files")
+    h, w = med.shape
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.2 * h / w + 0.4), squeeze=False)
+    touched = cells.any(1) & ~cells.all(1)
+    for ax, r, name in zip(axes[0], rows, names):
+        ax.imshow(med, cmap="gray", vmin=0, vmax=255)
+        keep = cells.any(1)
+        ax.scatter(q[keep & ~touched, 1], q[keep & ~touched, 2], s=2, c="#3c3")
+        ax.scatter(q[touched, 1], q[touched, 2], s=4, c="orange")
+        for a0, a1 in r["segments"]:
+            ax.plot([a0[0], a1[0]], [a0[1], a1[1]], c="red", lw=0.8)
+        ax.set_title(f"{name}: {r['jumps']} jumps", fontsize=9)
+        ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}")
 
 
 def lk(a):
@@ -210,6 +242,8 @@ def main(argv=None):
     s.add_argument("--frames", required=True)
     s.add_argument("--tol", type=float, default=10.0, help="grey levels: background where the window differs less")
     s.add_argument("--px", type=float, default=16.0, help="jump threshold, pixels at 256 wide")
+    s.add_argument("--plot", help="a PNG: the background, the queries and every jump, one panel per tracks file")
+    s.add_argument("--labels", help="comma-separated panel titles for --plot (default: the file names)")
     s.add_argument("tracks", nargs="+")
     k = sub.add_parser("lk", help="OpenCV Lucas-Kanade (models/baselines/lk_tracker.py) on the same queries")
     k.add_argument("--frames", required=True)
