@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from still_footage import background_cells, load_tracks, score_tracks  # noqa: E402
+from still_footage import background_cells, load_tracks, plot, score_tracks  # noqa: E402
 
 
 def clip():
@@ -48,6 +48,8 @@ def test_scores_count_errors_and_jumps_on_background_cells_only():
     assert s["steps"] == 4 and s["steps_passed"] == 1  # query 0: 3 steps; query 1: only t 2 -> 3
     np.testing.assert_allclose(m["within"], [100 * 5 / 7, 100 * 6 / 7, 100 * 6 / 7, 100 * 6 / 7, 100 * 6 / 7])
     assert m["jumps"] == 2 and m["jumps_passed"] == 0
+    assert len(m["segments"]) == 2 and s["segments"] == []
+    np.testing.assert_allclose(m["segments"][0], [q[0, 1:3], q[0, 1:3] + [5.0, 0.0]])
 
 
 def test_refusals(tmp_path):
@@ -64,3 +66,13 @@ def test_refusals(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(SystemExit, match="junk.npz"):
         load_tracks(str(tmp_path / "junk.npz"))
+
+
+def test_plot_writes_a_picture(tmp_path):
+    frames, med, q = clip()
+    tr = np.repeat(q[:, None, 1:3], 4, axis=1)
+    cells, rows = score_tracks(frames, med, [("a", q, tr), ("b", q, tr)])
+    plot(med, q, cells, rows, tmp_path / "p.png", "one,two")
+    assert (tmp_path / "p.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="--labels"):
+        plot(med, q, cells, rows, tmp_path / "q.png", "one")
