@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -55,18 +54,13 @@ def fetch(a):
     out = Path(a.out)
     if out.exists() and any(out.iterdir()):
         raise SystemExit(f"error: --out {out}: exists and is not empty (nothing is overwritten)")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from wallpapers import fetch as fetch_package  # apt-get download + dpkg -x
+
     with tempfile.TemporaryDirectory() as td:
-        td = Path(td)
-        r = subprocess.run(["apt-get", "download", PACKAGE], cwd=td, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise SystemExit(f"error: apt-get download {PACKAGE} failed: {r.stderr.strip()}")
-        debs = sorted(td.glob(f"{PACKAGE}_*.deb"))
-        if not debs:
-            raise SystemExit(f"error: apt-get download {PACKAGE} wrote no .deb")
-        subprocess.run(["dpkg", "-x", str(debs[-1]), str(td / "x")], check=True)
-        video = td / "x" / VIDEO
+        video = fetch_package(PACKAGE, Path(td)) / VIDEO
         if not video.is_file():
-            raise SystemExit(f"error: {debs[-1].name} has no {VIDEO}")
+            raise SystemExit(f"error: the package {PACKAGE} has no {VIDEO}")
         cap = cv2.VideoCapture(str(video))
         frames = []
         while True:
