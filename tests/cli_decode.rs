@@ -97,7 +97,7 @@ fn viterbi_stay_is_a_flag_with_a_value() {
         assert!(ok, "{text}");
     }
     let read = |p: &Path| std::fs::read_to_string(p).unwrap();
-    assert_eq!(read(&d), read(&off), "off is the default");
+    assert_eq!(read(&d), read(&on), "on is the default");
     let bad = t.path().join("bad.csv");
     let (ok, text) = track(&bad, &["--viterbi-stay", "maybe"]);
     assert!(!ok && text.contains("--viterbi-stay"), "{text}");

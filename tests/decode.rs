@@ -152,7 +152,22 @@ fn viterbi_3d_points_are_the_pointmap_at_the_picked_candidate() {
         k: 1,
         ..Default::default()
     }));
-    let full = run(Decode::Viterbi(ViterbiParams::default()));
+    // Peaks only: with `stay` a pick can be the query's own position in the argmax's pixel,
+    // the same 3D point at another 2D position (checked below).
+    let full = run(Decode::Viterbi(ViterbiParams {
+        stay: false,
+        ..Default::default()
+    }));
+    let stay = run(Decode::Viterbi(ViterbiParams::default()));
+    for i in 0..stay.num_queries() {
+        for f in 0..stay.num_frames() {
+            let (a, c) = (argmax.get(i, f), stay.get(i, f));
+            assert!(c.xyz.iter().all(|v| v.is_finite()), "query {i} frame {f}");
+            if a.x == c.x && a.y == c.y {
+                assert_eq!(a.xyz.map(f32::to_bits), c.xyz.map(f32::to_bits));
+            }
+        }
+    }
     let (mut same, mut moved) = (0, 0);
     for i in 0..argmax.num_queries() {
         for f in 0..argmax.num_frames() {

@@ -60,6 +60,11 @@ typedef struct Pt3Viterbi {
    * occluded pays, 0 to 1 (0: free; 1: the head's call plays no part in the path).
    */
   float occluded_motion;
+  /**
+   * 1: the query's own position is among every frame's candidates (`--viterbi-stay`, the
+   * default), so a point that does not move can stay put; 0: the map's peaks alone.
+   */
+  int stay;
 } Pt3Viterbi;
 
 /**

@@ -81,6 +81,9 @@ pub struct Pt3Viterbi {
     /// Share of the motion cost a step into or out of a frame the visibility head calls
     /// occluded pays, 0 to 1 (0: free; 1: the head's call plays no part in the path).
     pub occluded_motion: f32,
+    /// 1: the query's own position is among every frame's candidates (`--viterbi-stay`, the
+    /// default), so a point that does not move can stay put; 0: the map's peaks alone.
+    pub stay: c_int,
 }
 
 /// One query in one frame.
@@ -371,6 +374,7 @@ pub unsafe extern "C" fn pt3_viterbi_defaults(out: *mut Pt3Viterbi) -> Pt3Status
                 temperature: d.temperature,
                 lag: -1,
                 occluded_motion: d.occluded_motion,
+                stay: c_int::from(d.stay),
             }
         };
         Ok(())
@@ -404,7 +408,7 @@ pub unsafe extern "C" fn pt3_tracker_new_viterbi(
         cap: v.cap,
         temperature: v.temperature,
         occluded_motion: v.occluded_motion,
-        ..ViterbiParams::default()
+        stay: v.stay != 0,
     };
     if let Err(e) = p.validate() {
         return guard(|| Err(invalid(e)));

@@ -278,10 +278,16 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
             temperature: 0.0,
             lag: 7,
             occluded_motion: -1.0,
+            stay: 7,
         };
         assert_eq!(pt3_viterbi_defaults(&mut v), PT3_OK);
         assert_eq!(v.k as usize, ViterbiParams::default().k);
         assert_eq!(v.occluded_motion, ViterbiParams::default().occluded_motion);
+        assert_eq!(v.stay != 0, ViterbiParams::default().stay);
+        assert_eq!(
+            v.stay, 1,
+            "the query's position among the candidates by default"
+        );
         assert_eq!(v.lag, -1, "offline by default");
         let mut t = null_mut();
         assert_eq!(
@@ -318,6 +324,31 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
             }
         }
         eprintln!("points the path moved: {moved}");
+        // stay 0: the library's decoding over the map's peaks alone.
+        let mut nostay = null_mut();
+        let v0 = Pt3Viterbi { stay: 0, ..v };
+        assert_eq!(
+            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &v0, &mut nostay),
+            PT3_OK
+        );
+        for (rgb, _, _) in &frames {
+            assert_eq!(
+                pt3_tracker_push_frame(nostay, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
+                PT3_OK
+            );
+        }
+        assert_eq!(pt3_tracker_decode(nostay), PT3_OK, "{}", last());
+        let plain = lib(Decode::Viterbi(ViterbiParams {
+            stay: false,
+            ..ViterbiParams::default()
+        }));
+        for f in 0..frames.len() {
+            read(nostay, f, &mut pts);
+            for (i, p) in pts.iter().enumerate() {
+                assert_eq!((p.x, p.y), (plain.get(i, f).x, plain.get(i, f).y));
+            }
+        }
+        pt3_tracker_free(nostay);
         // Bad calls.
         let mut other = null_mut();
         assert_eq!(

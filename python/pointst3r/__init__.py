@@ -113,7 +113,8 @@ class Tracker:
     parameters viterbi_k (candidates per frame), viterbi_sigma (motion scale, px at 256 wide),
     viterbi_cap (largest step, px at 256 wide), viterbi_temperature and viterbi_occluded_motion
     (the share of the motion cost a step into or out of a frame called occluded pays, 0 to 1)
-    (None: the defaults of `pointst3r track --decode viterbi`). With "viterbi", `push_frame` returns each frame's
+    and viterbi_stay (the query's own position among every frame's candidates, `--viterbi-stay`;
+    on by default) (None: the defaults of `pointst3r track --decode viterbi`). With "viterbi", `push_frame` returns each frame's
     provisional (argmax) points and `track` / `result` the path; viterbi_lag=L streams instead
     (fixed-lag smoothing, `track --lag L`): frame t's points are final once frame t + L has
     been pushed (`frame`), memory bounded by L (a `history` longer than L may be given).
@@ -133,6 +134,7 @@ class Tracker:
         viterbi_temperature: Optional[float] = None,
         viterbi_lag: Optional[int] = None,
         viterbi_occluded_motion: Optional[float] = None,
+        viterbi_stay: Optional[bool] = None,
     ):
         if precision not in _PRECISIONS:
             raise ValueError(f"precision {precision!r}: give one of {', '.join(_PRECISIONS)}")
@@ -155,6 +157,7 @@ class Tracker:
             viterbi_temperature,
             viterbi_occluded_motion,
             viterbi_lag,
+            None if viterbi_stay is None else bool(viterbi_stay),
         )
 
     @property
@@ -301,6 +304,7 @@ def evaluate(
     viterbi_temperature: Optional[float] = None,
     viterbi_occluded_motion: Optional[float] = None,
     viterbi_lag: Optional[int] = None,
+    viterbi_stay: Optional[bool] = None,
 ) -> dict:
     """`pointst3r eval --shard K/N` with the model tracker: evaluates videos K, K+N, ... of
     `dataset` and returns the report (as `eval --json` writes it). `write_predictions` saves
@@ -320,6 +324,7 @@ def evaluate(
             None if model is None else os.fspath(model), precision, threads, query_mode, format,
             three_d, scaling, lift, decode, viterbi_k, viterbi_sigma, viterbi_cap,
             viterbi_temperature, viterbi_occluded_motion, viterbi_lag,
+            None if viterbi_stay is None else bool(viterbi_stay),
         )
     )
 

@@ -172,6 +172,7 @@ fn parse_decode(
     viterbi_cap: Option<f32>,
     viterbi_temperature: Option<f32>,
     viterbi_occluded_motion: Option<f32>,
+    viterbi_stay: Option<bool>,
     viterbi_lag: Option<usize>,
 ) -> PyResult<Decode> {
     Ok(match decode {
@@ -181,6 +182,7 @@ fn parse_decode(
                 || viterbi_cap.is_some()
                 || viterbi_temperature.is_some()
                 || viterbi_occluded_motion.is_some()
+                || viterbi_stay.is_some()
                 || viterbi_lag.is_some()
             {
                 return Err(PyValueError::new_err(
@@ -197,7 +199,7 @@ fn parse_decode(
                 cap: viterbi_cap.unwrap_or(d.cap),
                 temperature: viterbi_temperature.unwrap_or(d.temperature),
                 occluded_motion: viterbi_occluded_motion.unwrap_or(d.occluded_motion),
-                ..d
+                stay: viterbi_stay.unwrap_or(d.stay),
             };
             p.validate().map_err(PyValueError::new_err)?;
             Decode::Viterbi(p)
@@ -215,7 +217,8 @@ impl Tracker {
     #[new]
     #[pyo3(signature = (model=None, precision=None, threads=None, three_d=false, refine=false,
         decode="argmax", viterbi_k=None, viterbi_sigma=None, viterbi_cap=None,
-        viterbi_temperature=None, viterbi_occluded_motion=None, viterbi_lag=None))]
+        viterbi_temperature=None, viterbi_occluded_motion=None, viterbi_lag=None,
+    viterbi_stay=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -231,6 +234,7 @@ impl Tracker {
         viterbi_temperature: Option<f32>,
         viterbi_occluded_motion: Option<f32>,
         viterbi_lag: Option<usize>,
+        viterbi_stay: Option<bool>,
     ) -> PyResult<Self> {
         let decode = parse_decode(
             decode,
@@ -239,6 +243,7 @@ impl Tracker {
             viterbi_cap,
             viterbi_temperature,
             viterbi_occluded_motion,
+            viterbi_stay,
             viterbi_lag,
         )?;
         let dir = match model {
@@ -587,7 +592,8 @@ fn options_3d(
 #[pyo3(signature = (dataset, shard=(0, 1), write_predictions=None, model=None, precision=None,
     threads=None, query_mode="first", format="auto", three_d=false, scaling="median", lift=None,
     decode="viterbi", viterbi_k=None, viterbi_sigma=None, viterbi_cap=None,
-    viterbi_temperature=None, viterbi_occluded_motion=None, viterbi_lag=None))]
+    viterbi_temperature=None, viterbi_occluded_motion=None, viterbi_lag=None,
+    viterbi_stay=None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     py: Python<'_>,
@@ -609,6 +615,7 @@ fn evaluate(
     viterbi_temperature: Option<f32>,
     viterbi_occluded_motion: Option<f32>,
     viterbi_lag: Option<usize>,
+    viterbi_stay: Option<bool>,
 ) -> PyResult<String> {
     let decode = parse_decode(
         decode,
@@ -617,6 +624,7 @@ fn evaluate(
         viterbi_cap,
         viterbi_temperature,
         viterbi_occluded_motion,
+        viterbi_stay,
         viterbi_lag,
     )?;
     let shard = Shard::new(shard.0, shard.1).map_err(py_err)?;

@@ -303,3 +303,15 @@ def test_viterbi_decode_equals_the_cli(tmp_path, clip_frames, clip_queries):
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "--viterbi-occluded-motion 2 is not in 0..=1" in bad.stderr
     assert not (tmp_path / "bad.npz").exists()
+    # The query's own position among the candidates (on by default, as the CLI's): off is the
+    # CLI's `--viterbi-stay false`, and a decoding parameter, refused with the argmax.
+    out4 = tmp_path / "cli_nostay.npz"
+    run_cli("track", "--threads", "2", "--frames", frames, "--queries", CLIP / "queries.csv",
+            "--decode", "viterbi", "--viterbi-stay", "false", "--out", out4)
+    nostay = pointst3r.Tracker(threads=2, decode="viterbi", viterbi_stay=False)
+    np.testing.assert_array_equal(nostay.track(video, clip_queries)[0], np.load(out4)["tracks"])
+    stay = pointst3r.Tracker(threads=2, decode="viterbi", viterbi_stay=True)
+    on = pointst3r.Tracker(threads=2, decode="viterbi")
+    np.testing.assert_array_equal(stay.track(video, clip_queries)[0], on.track(video, clip_queries)[0])
+    with pytest.raises(ValueError, match="viterbi"):
+        pointst3r.Tracker(viterbi_stay=False)

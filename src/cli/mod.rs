@@ -45,7 +45,8 @@ pub struct DecodeArgs {
     #[arg(long, default_value_t = ViterbiParams::default().occluded_motion)]
     pub viterbi_occluded_motion: f32,
     /// Viterbi: the query's own position is always a candidate (its pixel's cosine as its
-    /// score), so a point that does not move can stay put whatever the map's peaks.
+    /// score), so a point that does not move can stay put whatever the map's peaks (on by
+    /// default; `--viterbi-stay false` decodes over the map's peaks alone).
     #[arg(long, value_name = "BOOL", default_value_t = ViterbiParams::default().stay,
           action = clap::ArgAction::Set)]
     pub viterbi_stay: bool,

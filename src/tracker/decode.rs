@@ -86,14 +86,17 @@ impl Default for ViterbiParams {
         // Chosen on four training videos (`examples/tune_decode.rs` on train videos
         // 490-493 of the 256x192 training set; README "Decoding"). With the committed model's
         // visibility head, paying the full motion cost across its occluded calls was better
-        // than free steps there (22.26 against 21.42 delta_avg at k 24, sigma 2).
+        // than free steps there (22.26 against 21.42 delta_avg at k 24, sigma 2). With the
+        // query's own position among the candidates, static-camera training videos 57.69 ->
+        // 57.95 (background jumps 0.18 -> 0.10 %) and moving-camera ones 22.87 -> 22.90; the
+        // whole val preset agreed (35.11 -> 35.23).
         ViterbiParams {
             k: 48,
             sigma: 3.0,
             cap: 40.0,
             temperature: 0.03,
             occluded_motion: 1.0,
-            stay: false,
+            stay: true,
         }
     }
 }
