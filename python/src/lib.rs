@@ -165,6 +165,7 @@ struct Tracker {
 
 /// `decode` ("argmax" or "viterbi") and the Viterbi parameters (None: the defaults), as the
 /// CLI's `--decode` and `--viterbi-*` flags; `viterbi_*` with "argmax" is refused.
+#[allow(clippy::too_many_arguments)]
 fn parse_decode(
     decode: &str,
     viterbi_k: Option<usize>,
