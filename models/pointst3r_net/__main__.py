@@ -1,4 +1,4 @@
-"""python -m pointst3r_net {export,train,evaluate,track,golden,flops,pack,teacher,import-bundle,calibrate-vis} ..."""
+"""python -m pointst3r_net {export,train,evaluate,track,golden,flops,pack,teacher,import-bundle,calibrate-vis,half} ..."""
 import sys
 
 
@@ -14,6 +14,7 @@ def main():
         "teacher": "pointst3r_net.teacher",
         "import-bundle": "pointst3r_net.onnx_import",
         "calibrate-vis": "pointst3r_net.calibrate",
+        "half": "pointst3r_net.checkpoint:half_main",
     }
     if len(sys.argv) < 2 or sys.argv[1] not in cmds:
         print("usage: python -m pointst3r_net {" + ",".join(cmds) + "} [args]  (-h after a command for help)")

@@ -322,3 +322,59 @@ def _mode_text(mode) -> str:
     kind, vmin, vmax = mode
     num = lambda x: "inf" if x == math.inf else ("-inf" if x == -math.inf else f"{x:g}")  # noqa: E731
     return f"('{kind}', {num(vmin)}, {num(vmax)})"
+
+
+def write_half(src, dst) -> tuple[int, int]:
+    """Writes checkpoint `src`'s weights as fp16 to `dst` (a new file): the form a training run's
+    weights are carried between machines in (committed, half the bytes; `train --init` loads it
+    back into fp32 parameters). Keeps 'args' and 'config'; notes the source. Refuses an existing
+    `dst`, a file that is not a checkpoint, and weights fp16 cannot hold (non-finite, or beyond
+    its range). Returns (tensors, bytes written)."""
+    src, dst = Path(src), Path(dst)
+    if dst.exists():
+        raise CheckpointError(f"{dst}: exists; choose another output")
+    if not src.is_file():
+        raise CheckpointError(f"checkpoint {src}: no such file")
+    try:
+        obj = torch.load(src, map_location="cpu", weights_only=True)
+    except Exception as e:  # a pickle that is not a plain checkpoint, or a corrupt file
+        raise CheckpointError(f"checkpoint {src}: cannot be read as a weights-only checkpoint ({e})") from e
+    if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
+        sd, extra = obj["model"], {k: obj[k] for k in ("args", "config") if k in obj}
+    elif isinstance(obj, dict) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+        sd, extra = obj, {}
+    else:
+        raise CheckpointError(f"checkpoint {src}: expected a state dict or a dict with key 'model'")
+    half = {}
+    top = torch.finfo(torch.float16).max
+    for k, v in sd.items():
+        if not isinstance(v, torch.Tensor):
+            raise CheckpointError(f"checkpoint {src}: entry {k} is not a tensor")
+        if v.is_floating_point():
+            if not torch.isfinite(v).all():
+                raise CheckpointError(f"checkpoint {src}: tensor {k} holds NaN or infinity")
+            if v.numel() and v.abs().max().item() > top:
+                raise CheckpointError(f"checkpoint {src}: tensor {k} exceeds fp16's range ({top:g})")
+            v = v.to(torch.float16)
+        half[k] = v.contiguous()
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    torch.save({"model": half, **extra, "source": {"checkpoint": src.name, "precision": "fp16"}}, tmp)
+    tmp.replace(dst)
+    return len(half), dst.stat().st_size
+
+
+def half_main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m pointst3r_net half",
+                                 description="checkpoint -> fp16 weights (to commit a run's output; "
+                                             "train --init reads it back)")
+    ap.add_argument("--checkpoint", required=True, help="a training snapshot, ema_<step>.pth or any checkpoint")
+    ap.add_argument("--out", required=True, help="file to write; refused if it exists")
+    a = ap.parse_args(argv)
+    try:
+        n, size = write_half(a.checkpoint, a.out)
+    except CheckpointError as e:
+        raise SystemExit(f"error: {e}")
+    print(f"wrote {a.out}: {n} tensors, {size / 2**20:.1f} MiB")

@@ -192,3 +192,50 @@ def test_desc_conf_mode_changes_what_the_network_computes():
         ra, rb = a(img, img.flip(-1)), b(img, img.flip(-1))
     assert torch.allclose(rb["desc_conf1"], ra["desc_conf1"] + 1, atol=1e-5)
     assert torch.equal(ra["desc1"], rb["desc1"])
+
+
+def test_half_weights_load_back_for_training(tmp_path):
+    """`half` writes fp16 weights a run carries between machines: half the bytes, every key,
+    `load_checkpoint` reads them back into fp32 parameters within fp16 rounding; it refuses an
+    existing output, a missing or corrupt file and weights fp16 cannot hold."""
+    from pointst3r_net.checkpoint import write_half
+
+    torch.manual_seed(0)
+    net = build_model(get_config("tiny")).eval()
+    src = tmp_path / "snap.pth"
+    torch.save({"model": net.state_dict(), "args": {"model": model_args_string(net.cfg)},
+                "config": net.cfg.to_dict()}, src)
+    dst = tmp_path / "snap.fp16.pth"
+    n, size = write_half(src, dst)
+    assert n == len(net.state_dict())
+    assert size < 0.6 * src.stat().st_size
+    sd, args = read_checkpoint(dst)
+    assert all(v.dtype == torch.float16 for v in sd.values() if v.is_floating_point())
+    back = build_model(get_config("tiny"))
+    rep = load_checkpoint(back, dst)
+    assert rep.missing == [] and rep.unexpected == []
+    for (k, a), b in zip(net.state_dict().items(), back.state_dict().values()):
+        assert b.dtype == a.dtype, k
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-4), k
+    x = torch.rand(1, 3, net.cfg.height, net.cfg.width)
+    with torch.no_grad():
+        d1 = net(x, x, pointmap=False)["desc1"]
+        d2 = back.eval()(x, x, pointmap=False)["desc1"]
+    assert (d1 - d2).abs().max().item() < 1e-2
+    with pytest.raises(CheckpointError, match="exists"):
+        write_half(src, dst)
+    with pytest.raises(CheckpointError, match="no such file"):
+        write_half(tmp_path / "missing.pth", tmp_path / "m.pth")
+    bad = tmp_path / "corrupt.pth"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt.pth"):
+        write_half(bad, tmp_path / "c.pth")
+    big = tmp_path / "big.pth"
+    torch.save({"w": torch.tensor([1e6])}, big)
+    with pytest.raises(CheckpointError, match="tensor w exceeds fp16"):
+        write_half(big, tmp_path / "b.pth")
+    nan = tmp_path / "nan.pth"
+    torch.save({"w": torch.tensor([float("nan")])}, nan)
+    with pytest.raises(CheckpointError, match="tensor w holds NaN"):
+        write_half(nan, tmp_path / "n.pth")
+    assert not (tmp_path / "b.pth").exists() and not (tmp_path / "n.pth").exists()
