@@ -324,31 +324,36 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
             }
         }
         eprintln!("points the path moved: {moved}");
+        // A tracker made with `params`, fed every frame and decoded, whose points must be
+        // `want`'s.
+        let decoded_as =
+            |params: &Pt3Viterbi, want: &pointst3r::Tracks, pts: &mut Vec<Pt3Point>| {
+                let mut t = null_mut();
+                assert_eq!(
+                    pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, params, &mut t),
+                    PT3_OK
+                );
+                for (rgb, _, _) in &frames {
+                    assert_eq!(
+                        pt3_tracker_push_frame(t, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
+                        PT3_OK
+                    );
+                }
+                assert_eq!(pt3_tracker_decode(t), PT3_OK, "{}", last());
+                for f in 0..frames.len() {
+                    read(t, f, pts);
+                    for (i, p) in pts.iter().enumerate() {
+                        assert_eq!((p.x, p.y), (want.get(i, f).x, want.get(i, f).y));
+                    }
+                }
+                pt3_tracker_free(t);
+            };
         // stay 0: the library's decoding over the map's peaks alone.
-        let mut nostay = null_mut();
-        let v0 = Pt3Viterbi { stay: 0, ..v };
-        assert_eq!(
-            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &v0, &mut nostay),
-            PT3_OK
-        );
-        for (rgb, _, _) in &frames {
-            assert_eq!(
-                pt3_tracker_push_frame(nostay, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
-                PT3_OK
-            );
-        }
-        assert_eq!(pt3_tracker_decode(nostay), PT3_OK, "{}", last());
         let plain = lib(Decode::Viterbi(ViterbiParams {
             stay: false,
             ..ViterbiParams::default()
         }));
-        for f in 0..frames.len() {
-            read(nostay, f, &mut pts);
-            for (i, p) in pts.iter().enumerate() {
-                assert_eq!((p.x, p.y), (plain.get(i, f).x, plain.get(i, f).y));
-            }
-        }
-        pt3_tracker_free(nostay);
+        decoded_as(&Pt3Viterbi { stay: 0, ..v }, &plain, &mut pts);
         // Bad calls.
         let mut other = null_mut();
         assert_eq!(
@@ -381,26 +386,7 @@ fn viterbi_tracker_gives_provisional_points_then_the_library_path() {
         );
         assert_eq!(pt3_tracker_decode(null_mut()), PT3_ERR_NULL);
         // Streaming with a lag of 2 frames: the same points as the library's.
-        let mut s = null_mut();
-        let lag2 = Pt3Viterbi { lag: 2, ..v };
-        assert_eq!(
-            pt3_tracker_new_viterbi(model, w, h, q.as_ptr(), n, 1, 0, &lag2, &mut s),
-            PT3_OK
-        );
-        for (rgb, _, _) in &frames {
-            assert_eq!(
-                pt3_tracker_push_frame(s, rgb.as_ptr(), w, h, w as usize * 3, null_mut()),
-                PT3_OK
-            );
-        }
-        assert_eq!(pt3_tracker_decode(s), PT3_OK, "{}", last());
-        for f in 0..frames.len() {
-            read(s, f, &mut pts);
-            for (i, p) in pts.iter().enumerate() {
-                assert_eq!((p.x, p.y), (lagged.get(i, f).x, lagged.get(i, f).y));
-            }
-        }
-        pt3_tracker_free(s);
+        decoded_as(&Pt3Viterbi { lag: 2, ..v }, &lagged, &mut pts);
         pt3_tracker_free(other);
         pt3_tracker_free(t);
         pt3_model_free(model);
