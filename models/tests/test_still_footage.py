@@ -50,6 +50,10 @@ def test_scores_count_errors_and_jumps_on_background_cells_only():
     assert m["jumps"] == 2 and m["jumps_passed"] == 0
     assert len(m["segments"]) == 2 and s["segments"] == []
     np.testing.assert_allclose(m["segments"][0], [q[0, 1:3], q[0, 1:3] + [5.0, 0.0]])
+    # the list names each jump: query 0 into frame 2 (20 px at 256 wide) and back out in frame 3
+    assert [(i, t) for i, t, *_ in m["jump_list"]] == [(0, 2), (0, 3)] and s["jump_list"] == []
+    i, t, a, b, d = m["jump_list"][0]
+    np.testing.assert_allclose([*a, *b, d], [*q[0, 1:3], *(q[0, 1:3] + [5.0, 0.0]), 20.0])
 
 
 def test_refusals(tmp_path):

@@ -144,8 +144,12 @@ def score_tracks(frames, med, tracks, tol=10.0, px=16.0):
         step = np.linalg.norm(tr[:, 1:] - tr[:, :-1], axis=-1) * scale
         both = cells[:, 1:] & cells[:, :-1]
         bp = both & passed[:, None]
-        jump_segments = [(tr[i, t], tr[i, t + 1]) for i, t in zip(*np.nonzero(both & (step > px)))]
-        rows.append({"name": name, "segments": jump_segments, "within": within, "mean": float(np.mean(within)),
+        jumps_at = list(zip(*np.nonzero(both & (step > px))))
+        jump_segments = [(tr[i, t], tr[i, t + 1]) for i, t in jumps_at]
+        # each jump: (query, the frame it lands in, from (x, y), to (x, y), length at 256 wide)
+        jump_list = [(int(i), int(t) + 1, tuple(tr[i, t]), tuple(tr[i, t + 1]), float(step[i, t]))
+                     for i, t in jumps_at]
+        rows.append({"name": name, "segments": jump_segments, "jump_list": jump_list, "within": within, "mean": float(np.mean(within)),
                      "median_px": float(np.median(err[cells])), "jumps": int((both & (step > px)).sum()),
                      "steps": int(both.sum()), "jumps_passed": int((bp & (step > px)).sum()),
                      "steps_passed": int(bp.sum())})
@@ -176,6 +180,13 @@ def score(a):
         print(f"| {r['name']} | " + " | ".join(f"{v:.2f}" for v in r["within"]) + f" | {r['mean']:.2f} | "
               f"{r['median_px']:.2f} | {j} of {s} ({100.0 * j / max(s, 1):.2f} %) | "
               f"{jp} of {sp} ({100.0 * jp / max(sp, 1):.2f} %) |")
+    if a.list:
+        q = load_tracks(a.tracks[0])[0]
+        for r in rows:
+            for i, t, (x0, y0), (x1, y1), d in r["jump_list"]:
+                print(f"{r['name']}: query {i} ({q[i, 1]:.1f}, {q[i, 2]:.1f}) frame {t}: "
+                      f"({x0:.1f}, {y0:.1f}) -> ({x1:.1f}, {y1:.1f}) (frame pixels), {d:.1f} px at 256 wide"
+                      + (" (passed over)" if not cells[i].all() else ""))
     if a.plot:
         plot(med, load_tracks(a.tracks[0])[0], cells, rows, a.plot, a.labels)
 
@@ -238,6 +249,7 @@ def main(argv=None):
     s.add_argument("--px", type=float, default=16.0, help="jump threshold, pixels at 256 wide")
     s.add_argument("--plot", help="a PNG: the background, the queries and every jump, one panel per tracks file")
     s.add_argument("--labels", help="comma-separated panel titles for --plot (default: the file names)")
+    s.add_argument("--list", action="store_true", help="print every jump: query, frame, from, to, length")
     s.add_argument("tracks", nargs="+")
     k = sub.add_parser("lk", help="OpenCV Lucas-Kanade (models/baselines/lk_tracker.py) on the same queries")
     k.add_argument("--frames", required=True)
