@@ -273,7 +273,11 @@ def load_state_dict_into(model: torch.nn.Module, sd: dict, *, strict: bool = Tru
             f"checkpoint lacks {len(hard_missing)} model keys, e.g. " + ", ".join(hard_missing[:5])
         )
     rep.vis_loaded = model.cfg.has_vis and not any(".head_vis." in k for k in rep.missing)
-    to_load = {k: v for k, v in sd.items() if k in own}
+    # Every tensor in the model's own dtype: the meta path below assigns the checkpoint's tensors
+    # as they are, so fp16 weights (`half`, a run carried between machines) would make an fp16
+    # model that fp32 inputs cannot run through (the copy_ path converts by itself).
+    to_load = {k: v.to(own[k].dtype) if v.is_floating_point() and own[k].is_floating_point() else v
+               for k, v in sd.items() if k in own}
     meta = any(p.is_meta for p in model.parameters())
     if meta:
         if rep.missing:

@@ -222,6 +222,13 @@ def test_half_weights_load_back_for_training(tmp_path):
         d1 = net(x, x, pointmap=False)["desc1"]
         d2 = back.eval()(x, x, pointmap=False)["desc1"]
     assert (d1 - d2).abs().max().item() < 1e-2
+    # into a meta-device model (the way `export` loads a checkpoint): fp32 parameters too
+    meta = build_model(get_config("tiny"), device="meta")
+    load_checkpoint(meta, dst)
+    assert all(p.dtype == torch.float32 and not p.is_meta for p in meta.parameters())
+    with torch.no_grad():
+        d3 = meta.eval()(x, x, pointmap=False)["desc1"]
+    assert torch.equal(d2, d3)
     with pytest.raises(CheckpointError, match="exists"):
         write_half(src, dst)
     with pytest.raises(CheckpointError, match="no such file"):
